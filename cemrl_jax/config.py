@@ -1,0 +1,196 @@
+"""The one configuration object of a run: a flat, frozen, validated dataclass.
+
+Defaults are the values of the authors' reference code (Pourchot & Sigaud, 2019); every field can
+be overridden as `key=value` from the command line (see `experiments/`). Validation happens in
+`__post_init__`, so a bad value raises a `ValueError` naming the field before anything compiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+ALGOS = ("cem_td3", "cem_ddpg", "cem", "td3", "multi_td3", "erl")
+IMPLEMENTED_ALGOS = ("cem_td3", "cem_ddpg", "cem")
+WEIGHTS = ("log", "uniform")
+VAR_SCALES = ("reference", "paper")
+ACTIVATIONS = ("tanh", "relu")
+
+
+@dataclass(frozen=True)
+class Config:
+    # --- task -------------------------------------------------------------------------------
+    algo: str = "cem_td3"  # which algorithm: cem_td3 (the paper's CEM-RL), cem_ddpg, cem
+    env: str = "ant"  # a Brax environment name, or a toy environment (see cemrl_jax.envs)
+    backend: str = "mjx"  # Brax physics pipeline: mjx | generalized | positional | spring
+    episode_length: int = 1000  # time limit of one episode (truncation is stored as not-done)
+    total_steps: int = 1_000_000  # budget of counted env steps; the crossing generation completes
+    start_steps: int = 10_000  # gradient steps start once counted steps > start_steps (strict)
+    # --- CEM ----------------------------------------------------------------------------------
+    pop_size: int = 10  # individuals sampled per generation
+    num_learners: int = 5  # the first num_learners individuals take TD3 gradient steps
+    num_elites: int = 5  # top individuals (by fitness) that form the new mean and variance
+    sigma_init: float = 1e-3  # initial CEM *variance* (std ~ 0.0316), as in the reference
+    damp_init: float = 1e-3  # initial extra variance (epsilon) added after each update
+    damp_final: float = 1e-5  # the value the extra variance decays towards (sigma_end)
+    damp_tau: float = 0.95  # decay: damp <- damp_tau * damp + (1 - damp_tau) * damp_final
+    weights: str = "log"  # elite weights: log (w_i ~ log((K+1)/i)) | uniform (1/K)
+    var_scale: str = "reference"  # reference: var has the extra 1/K factor | paper: without
+    antithetic: bool = True  # mirrored sampling: eps_1..eps_n, -eps_1..-eps_n
+    elitism: bool = False  # the last individual is replaced by the previous generation's best
+    # --- networks -----------------------------------------------------------------------------
+    actor_hidden: tuple[int, ...] = (400, 300)  # hidden layer sizes of the actor
+    critic_hidden: tuple[int, ...] = (400, 300)  # hidden layer sizes of each critic
+    actor_activation: str = "tanh"  # hidden activation of the actor: tanh | relu
+    layer_norm: bool = False  # LayerNorm after each hidden linear layer (actor and critic)
+    # --- TD3 ----------------------------------------------------------------------------------
+    actor_lr: float = 1e-3  # Adam learning rate of the learners (a fresh Adam each generation)
+    critic_lr: float = 1e-3  # Adam learning rate of the shared critic
+    discount: float = 0.99  # gamma
+    tau: float = 5e-3  # Polyak rate of the target critic, after every critic step
+    batch_size: int = 100  # minibatch size, sampled uniformly with replacement
+    buffer_size: int = 1_000_000  # capacity of the circular replay buffer (transitions)
+    policy_noise: float = 0.2  # std of the target-policy smoothing noise (TD3)
+    noise_clip: float = 0.5  # clip of the target-policy smoothing noise (TD3)
+    # --- evaluation ---------------------------------------------------------------------------
+    num_eval_episodes: int = 10  # deterministic episodes of the mean actor, each generation
+    max_generations: int = 0  # size of the metrics log of train(); 0 = the worst case bound
+
+    def __post_init__(self) -> None:
+        # Accept lists (e.g. from YAML/CLI) for the tuple fields, but store tuples (hashable).
+        for name in ("actor_hidden", "critic_hidden"):
+            value = getattr(self, name)
+            if isinstance(value, list):
+                object.__setattr__(self, name, tuple(value))
+        _check_types(self)
+        _check_values(self)
+
+    # --- derived values -------------------------------------------------------------------------
+    @property
+    def twin_critic(self) -> bool:
+        """TD3 keeps two critics (clipped double Q); DDPG keeps one."""
+        return self.algo != "cem_ddpg"
+
+    @property
+    def uses_critic(self) -> bool:
+        return self.algo != "cem" and self.num_learners > 0
+
+    @property
+    def generation_bound(self) -> int:
+        """Most generations train() can need: every episode may end after one step."""
+        if self.max_generations > 0:
+            return self.max_generations
+        return math.ceil(self.total_steps / self.pop_size) + 1
+
+    def replace(self, **changes: Any) -> Config:
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> Config:
+        """Builds a Config, rejecting unknown keys with the list of valid ones."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(
+                f"unknown config key(s) {unknown}; valid keys are: {', '.join(sorted(known))}"
+            )
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _expected_type(field: dataclasses.Field) -> Any:
+    return {"str": str, "int": int, "float": float, "bool": bool}.get(
+        str(field.type), tuple if "tuple" in str(field.type) else None
+    )
+
+
+def _check_types(config: Config) -> None:
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        expected = _expected_type(field)
+        if expected is None:
+            continue
+        if expected is float and isinstance(value, int) and not isinstance(value, bool):
+            object.__setattr__(config, field.name, float(value))
+            continue
+        if expected is int and isinstance(value, bool):
+            raise ValueError(f"{field.name}={value!r} must be an integer, not a bool")
+        if not isinstance(value, expected):
+            raise ValueError(
+                f"{field.name}={value!r} must be of type {expected.__name__}, "
+                f"got {type(value).__name__}"
+            )
+        if expected is tuple and not all(
+            isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value
+        ):
+            raise ValueError(f"{field.name}={value!r} must be a tuple of positive integers")
+
+
+def _require(condition: bool, message: str) -> None:
+    if not condition:
+        raise ValueError(message)
+
+
+def _check_values(c: Config) -> None:
+    _require(c.algo in ALGOS, f"algo={c.algo!r} is unknown; choose one of {ALGOS}")
+    _require(
+        c.algo in IMPLEMENTED_ALGOS,
+        f"algo={c.algo!r} is not available yet; available: {IMPLEMENTED_ALGOS}",
+    )
+    _require(c.episode_length >= 1, f"episode_length={c.episode_length} must be >= 1")
+    _require(c.total_steps >= 1, f"total_steps={c.total_steps} must be >= 1")
+    _require(c.start_steps >= 0, f"start_steps={c.start_steps} must be >= 0")
+    _require(c.pop_size >= 2, f"pop_size={c.pop_size} must be >= 2")
+    _require(
+        not c.antithetic or c.pop_size % 2 == 0,
+        f"pop_size={c.pop_size} must be even when antithetic=True",
+    )
+    _require(
+        0 <= c.num_learners <= c.pop_size,
+        f"num_learners={c.num_learners} must be between 0 and pop_size={c.pop_size}",
+    )
+    _require(
+        1 <= c.num_elites <= c.pop_size,
+        f"num_elites={c.num_elites} must be between 1 and pop_size={c.pop_size}",
+    )
+    _require(
+        not c.elitism or c.num_learners < c.pop_size,
+        f"num_learners={c.num_learners} must be < pop_size={c.pop_size} when elitism=True "
+        "(the elite takes the last, CEM-only, slot)",
+    )
+    _require(
+        c.algo not in ("cem_td3", "cem_ddpg") or c.num_learners >= 1,
+        f"num_learners={c.num_learners} must be >= 1 for algo={c.algo} (use algo=cem for none)",
+    )
+    for name in ("sigma_init", "actor_lr", "critic_lr", "tau"):
+        value = getattr(c, name)
+        _require(math.isfinite(value) and value > 0, f"{name}={value} must be finite and > 0")
+    for name in ("damp_init", "damp_final", "policy_noise", "noise_clip"):
+        value = getattr(c, name)
+        _require(math.isfinite(value) and value >= 0, f"{name}={value} must be finite and >= 0")
+    _require(0.0 <= c.damp_tau <= 1.0, f"damp_tau={c.damp_tau} must be in [0, 1]")
+    _require(0.0 <= c.discount <= 1.0, f"discount={c.discount} must be in [0, 1]")
+    _require(c.tau <= 1.0, f"tau={c.tau} must be in (0, 1]")
+    _require(c.weights in WEIGHTS, f"weights={c.weights!r} must be one of {WEIGHTS}")
+    _require(c.var_scale in VAR_SCALES, f"var_scale={c.var_scale!r} must be one of {VAR_SCALES}")
+    _require(
+        c.actor_activation in ACTIVATIONS,
+        f"actor_activation={c.actor_activation!r} must be one of {ACTIVATIONS}",
+    )
+    _require(len(c.actor_hidden) >= 1, "actor_hidden must have at least one layer")
+    _require(len(c.critic_hidden) >= 1, "critic_hidden must have at least one layer")
+    _require(c.batch_size >= 1, f"batch_size={c.batch_size} must be >= 1")
+    _require(
+        c.buffer_size >= c.batch_size,
+        f"buffer_size={c.buffer_size} must be >= batch_size={c.batch_size}",
+    )
+    _require(c.num_eval_episodes >= 1, f"num_eval_episodes={c.num_eval_episodes} must be >= 1")
+    _require(c.max_generations >= 0, f"max_generations={c.max_generations} must be >= 0")
+    # Imported here: envs imports brax, and only this check needs it.
+    from cemrl_jax.envs import check_env
+
+    check_env(c.env, c.backend)

@@ -1,0 +1,282 @@
+"""CEM-RL (Pourchot & Sigaud, ICLR 2019, Algorithm 1) as one jitted generation step.
+
+One generation, all on device, no host round-trip:
+  1. ask     sample the population from N(mean, diag(var)), mirrored pairs (cem.ask);
+  2. learn   if counted steps > start_steps: with actor_steps = the previous generation's counted
+             steps, critic block i (actor_steps // num_learners critic steps, target actions from
+             learner i as sampled) runs for i = 0..L-1 in turn, keeping a critic snapshot after
+             each; then all L actor blocks (actor_steps steps each, fresh Adam, loss -Q1) run at
+             once, vmapped, learner i against snapshot i. This is exactly the reference's
+             sequential loop, since actor steps never touch the critic (tests/test_schedule.py);
+  3. play    every individual plays one deterministic episode (its return is its fitness) in one
+             vmapped batch together with `num_eval_episodes` episodes of the mean actor;
+  4. store   the population's valid transitions enter the replay buffer; they count as steps;
+  5. tell    the top num_elites by fitness give the new mean and variance (cem.tell).
+
+The evaluated mean actor is the one that generated this population, i.e. the mean formed at
+`total_steps` counted steps before this generation; metrics log it against those steps
+(`eval_env_steps`). Evaluation steps are neither counted nor stored, as in the reference.
+
+`make_trainer(config)` returns pure `init(key)` and `step(state)`; `make_train(config)` returns
+`train(key)`, the whole run as one `lax.while_loop`, usable as `jax.jit(jax.vmap(train))(keys)`.
+Library code never calls `jax.jit`: the caller chooses the jit boundary.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env
+from flax import struct
+
+from cemrl_jax import cem as cem_lib
+from cemrl_jax import replay
+from cemrl_jax.config import Config
+from cemrl_jax.envs import make_env
+from cemrl_jax.networks import Actor, make_actor, make_critic
+from cemrl_jax.rollout import Episode, rollout
+from cemrl_jax.td3 import TD3, CriticState, make_td3
+
+Params = Any
+Metrics = dict[str, jax.Array]
+
+
+@struct.dataclass
+class TrainState:
+    cem: cem_lib.CEMState
+    critic: CriticState | None  # None for algo=cem
+    replay: replay.ReplayState | None  # None for algo=cem
+    key: jax.Array
+    total_steps: jax.Array  # [] int32 counted env steps so far
+    actor_steps: jax.Array  # [] int32 counted env steps of the previous generation
+    generation: jax.Array  # [] int32 generations completed
+
+
+class Trainer(NamedTuple):
+    init: Any  # (key) -> TrainState
+    step: Any  # (TrainState) -> (TrainState, Metrics): one whole generation
+    env: Env
+    actor: Actor
+
+
+def _take(tree: Params, index) -> Params:
+    return jax.tree.map(lambda x: x[index], tree)
+
+
+def critic_block(
+    td3: TD3, config: Config, key, critic: CriticState, buffer, actor_params, num_steps
+) -> tuple[CriticState, jax.Array]:
+    """`num_steps` critic updates with target actions from one learner; returns the mean loss."""
+
+    def body(_, carry):
+        critic, key, loss_sum = carry
+        key, key_batch, key_noise = jax.random.split(key, 3)
+        batch = replay.sample(key_batch, buffer, config.batch_size)
+        critic, loss = td3.update_critic(key_noise, critic, actor_params, batch)
+        return critic, key, loss_sum + loss
+
+    critic, _, loss_sum = jax.lax.fori_loop(0, num_steps, body, (critic, key, jnp.zeros(())))
+    return critic, loss_sum / jnp.maximum(num_steps, 1)
+
+
+def actor_block(
+    td3: TD3, config: Config, key, actor_params, critic_params, buffer, num_steps
+) -> tuple[Params, jax.Array]:
+    """`num_steps` actor updates from a fresh Adam against a fixed critic; returns the mean loss."""
+
+    def body(_, carry):
+        actor, key, loss_sum = carry
+        key, key_batch = jax.random.split(key)
+        batch = replay.sample(key_batch, buffer, config.batch_size)
+        actor, loss = td3.update_actor(actor, critic_params, batch)
+        return actor, key, loss_sum + loss
+
+    init = (td3.init_actor(actor_params), key, jnp.zeros(()))
+    actor, _, loss_sum = jax.lax.fori_loop(0, num_steps, body, init)
+    return actor.params, loss_sum / jnp.maximum(num_steps, 1)
+
+
+def gradient_phase(
+    td3: TD3, config: Config, key, learners, critic: CriticState, buffer, actor_steps
+) -> tuple[Params, CriticState, Metrics]:
+    """The reference schedule for `learners` (every leaf [num_learners, ...]).
+
+    Critic blocks run one learner after another (a `lax.scan`); the actor blocks then run at the
+    same time (`jax.vmap`), learner i against the critic snapshot taken after block i.
+    """
+    num_learners = config.num_learners
+    key_critic, key_actor = jax.random.split(key)
+    num_critic_steps = actor_steps // num_learners
+
+    def one_critic_block(critic, inputs):
+        key_i, actor_i = inputs
+        critic, loss = critic_block(td3, config, key_i, critic, buffer, actor_i, num_critic_steps)
+        return critic, (critic.params, loss)
+
+    critic, (snapshots, critic_losses) = jax.lax.scan(
+        one_critic_block, critic, (jax.random.split(key_critic, num_learners), learners)
+    )  # snapshots: every leaf [num_learners, num_critics, ...]
+    trained, actor_losses = jax.vmap(
+        lambda k, a, c: actor_block(td3, config, k, a, c, buffer, actor_steps)
+    )(jax.random.split(key_actor, num_learners), learners, snapshots)
+    metrics = {
+        "critic_loss": critic_losses.mean(),
+        "actor_loss": actor_losses.mean(),
+        "critic_steps": num_critic_steps * num_learners,
+        "actor_steps": actor_steps,
+    }
+    return trained, critic, metrics
+
+
+def fitness_metrics(config: Config, fitness: jax.Array, num_learners: int) -> Metrics:
+    """Population columns of the reference log (fitness [pop_size])."""
+    top_half = jnp.sort(fitness)[::-1][: config.pop_size // 2]
+    metrics = {
+        "fitness_mean": fitness.mean(),
+        "fitness_max": fitness.max(),
+        "fitness_top_half": top_half.mean(),
+    }
+    if num_learners > 0:
+        metrics["fitness_learners"] = fitness[:num_learners].mean()
+    if num_learners < config.pop_size:
+        metrics["fitness_cem"] = fitness[num_learners:].mean()
+    return metrics
+
+
+CEM_RL_ALGOS = ("cem_td3", "cem_ddpg", "cem")
+
+
+def make_trainer(config: Config) -> Trainer:
+    """Pure `init(key) -> state` and `step(state) -> (state, metrics)` for one seed.
+
+    Every algorithm's state has `total_steps` (counted env steps) and `generation` fields, and its
+    `step` is one generation (or one jitted chunk of environment steps), so `make_train` and the
+    runner drive all of them alike. The CEM-RL family lives here; the baselines in
+    `cemrl_jax.algos`.
+    """
+    if config.algo not in CEM_RL_ALGOS:
+        from cemrl_jax.algos import make_algo_trainer
+
+        return make_algo_trainer(config)
+    return make_cem_rl_trainer(config)
+
+
+def make_cem_rl_trainer(config: Config) -> Trainer:
+    """CEM-TD3 (the paper's CEM-RL), CEM-DDPG and plain CEM, as one generation step."""
+    env = make_env(config.env, config.backend)
+    obs_size, action_size = env.observation_size, env.action_size
+    actor = make_actor(config, action_size)
+    critic_net = make_critic(config)
+    cem = cem_lib.make_cem(config)
+    td3 = make_td3(config, actor, critic_net)
+    uses_critic = config.uses_critic
+    num_learners = config.num_learners if uses_critic else 0
+    pop_size, num_eval = config.pop_size, config.num_eval_episodes
+
+    def init(key: jax.Array) -> TrainState:
+        key, key_actor, key_critic = jax.random.split(key, 3)
+        dummy_obs, dummy_action = jnp.zeros((obs_size,)), jnp.zeros((action_size,))
+        mean_params = actor.init(key_actor, dummy_obs)
+        critic, buffer = None, None
+        if uses_critic:
+            critic = td3.init_critic(critic_net.init(key_critic, dummy_obs, dummy_action))
+            buffer = replay.init(config.buffer_size, obs_size, action_size)
+        zero = jnp.zeros((), jnp.int32)
+        return TrainState(
+            cem=cem.init(mean_params),
+            critic=critic,
+            replay=buffer,
+            key=key,
+            total_steps=zero,
+            actor_steps=zero,
+            generation=zero,
+        )
+
+    def play(key, pop_params: Params, mean_params: Params) -> tuple[Episode, Episode]:
+        """Population episodes and the mean actor's evaluation episodes, in one vmapped batch."""
+        eval_params = jax.tree.map(lambda m: jnp.broadcast_to(m, (num_eval, *m.shape)), mean_params)
+        batch_params = jax.tree.map(lambda p, e: jnp.concatenate([p, e]), pop_params, eval_params)
+        keys = jax.random.split(key, pop_size + num_eval)
+        episodes = jax.vmap(lambda k, p: rollout(k, env, actor.apply, p, config.episode_length))(
+            keys, batch_params
+        )  # every leaf [pop_size + num_eval, episode_length, ...]
+        return _take(episodes, slice(0, pop_size)), _take(episodes, slice(pop_size, None))
+
+    def step(state: TrainState) -> tuple[TrainState, Metrics]:
+        key, key_ask, key_grad, key_play = jax.random.split(state.key, 4)
+        pop_params = cem.ask(key_ask, state.cem)  # every leaf [pop_size, ...]
+        critic, buffer, metrics = state.critic, state.replay, {}
+
+        if uses_critic:
+            learning = state.total_steps > config.start_steps
+            actor_steps = jnp.where(learning, state.actor_steps, 0)  # 0 steps = phase skipped
+            learners = _take(pop_params, slice(0, num_learners))
+            trained, critic, metrics = gradient_phase(
+                td3, config, key_grad, learners, critic, buffer, actor_steps
+            )
+            pop_params = jax.tree.map(lambda p, t: p.at[:num_learners].set(t), pop_params, trained)
+
+        pop_episodes, eval_episodes = play(key_play, pop_params, state.cem.mean)
+        fitness = pop_episodes.episode_return  # [pop_size]
+        counted = pop_episodes.length.sum()
+        if uses_critic:
+            buffer = replay.add(buffer, pop_episodes.transitions, pop_episodes.mask)
+        cem_state = cem.tell(state.cem, pop_params, fitness)
+
+        new_state = TrainState(
+            cem=cem_state,
+            critic=critic,
+            replay=buffer,
+            key=key,
+            total_steps=state.total_steps + counted,
+            actor_steps=counted,
+            generation=state.generation + 1,
+        )
+        metrics = {
+            "generation": new_state.generation,
+            "env_steps": new_state.total_steps,
+            "eval_env_steps": state.total_steps,
+            "eval_return": eval_episodes.episode_return.mean(),
+            "eval_return_std": eval_episodes.episode_return.std(),
+            **fitness_metrics(config, fitness, num_learners),
+            **metrics,
+            "var_mean": cem_lib.tree_mean(cem_state.var),
+            "damp": cem_state.damp,
+        }
+        return new_state, metrics
+
+    return Trainer(init=init, step=step, env=env, actor=actor)
+
+
+def make_train(config: Config):
+    """`train(key) -> (final_state, metrics)`: the whole run until `total_steps` counted steps.
+
+    `metrics` holds one row per generation, every leaf `[config.generation_bound]`; rows where
+    `metrics["valid"]` is false were never reached. Works under `jax.jit(jax.vmap(train))(keys)`.
+    """
+    trainer = make_trainer(config)
+    num_rows = config.generation_bound
+
+    def train(key: jax.Array) -> tuple[TrainState, Metrics]:
+        state = trainer.init(key)
+        row_shapes = jax.eval_shape(trainer.step, state)[1]
+        log = jax.tree.map(lambda s: jnp.zeros((num_rows, *s.shape), s.dtype), row_shapes)
+        log["valid"] = jnp.zeros((num_rows,), bool)
+
+        def running(carry):
+            state, _ = carry
+            return (state.total_steps < config.total_steps) & (state.generation < num_rows)
+
+        def generation(carry):
+            state, log = carry
+            row = state.generation
+            state, metrics = trainer.step(state)
+            metrics = {**metrics, "valid": jnp.bool_(True)}
+            log = jax.tree.map(lambda column, x: column.at[row].set(x), log, metrics)
+            return state, log
+
+        return jax.lax.while_loop(running, generation, (state, log))
+
+    return train
