@@ -35,6 +35,7 @@ from cemrl_jax import cem as cem_lib
 from cemrl_jax import replay
 from cemrl_jax.config import Config
 from cemrl_jax.envs import make_env
+from cemrl_jax.memory import check_fits
 from cemrl_jax.networks import Actor, make_actor, make_critic
 from cemrl_jax.rollout import Episode, rollout
 from cemrl_jax.td3 import TD3, CriticState, make_td3
@@ -167,6 +168,7 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
     """CEM-TD3 (the paper's CEM-RL), CEM-DDPG and plain CEM, as one generation step."""
     env = make_env(config.env, config.backend)
     obs_size, action_size = env.observation_size, env.action_size
+    check_fits(config, obs_size, action_size)  # fail before compiling, not with an OOM
     actor = make_actor(config, action_size)
     critic_net = make_critic(config)
     cem = cem_lib.make_cem(config)
