@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 ALGOS = ("cem_td3", "cem_ddpg", "cem", "td3", "multi_td3", "erl")
-IMPLEMENTED_ALGOS = ("cem_td3", "cem_ddpg", "cem")
+IMPLEMENTED_ALGOS = ("cem_td3", "cem_ddpg", "cem", "td3", "multi_td3", "erl")
 WEIGHTS = ("log", "uniform")
 VAR_SCALES = ("reference", "paper")
 ACTIVATIONS = ("tanh", "relu")
@@ -22,7 +22,7 @@ ACTIVATIONS = ("tanh", "relu")
 @dataclass(frozen=True)
 class Config:
     # --- task -------------------------------------------------------------------------------
-    algo: str = "cem_td3"  # which algorithm: cem_td3 (the paper's CEM-RL), cem_ddpg, cem
+    algo: str = "cem_td3"  # cem_td3 (the paper's CEM-RL) | cem_ddpg | cem | td3 | multi_td3 | erl
     env: str = "ant"  # a Brax environment name, or a toy environment (see cemrl_jax.envs)
     backend: str = "mjx"  # Brax physics pipeline: mjx | generalized | positional | spring
     episode_length: int = 1000  # time limit of one episode (truncation is stored as not-done)
@@ -57,6 +57,26 @@ class Config:
     # --- evaluation ---------------------------------------------------------------------------
     num_eval_episodes: int = 10  # deterministic episodes of the mean actor, each generation
     max_generations: int = 0  # size of the metrics log of train(); 0 = the worst case bound
+    # --- speed (never changes results) ---------------------------------------------------------
+    loop_unroll: int = 1  # gradient steps per while-loop iteration (masked tail; exact)
+    # --- variants of the paper's appendices (all off in its main runs) ---------------------------
+    importance_mixing: bool = False  # reuse previous CEM-only samples (Appendix B, Algorithm 2)
+    action_noise: bool = False  # each learner also plays one noisy episode (Appendix C, n_noisy)
+    action_noise_std: float = 0.1  # Gaussian action noise std (action_noise; td3/multi_td3 explore)
+    # --- td3 / multi_td3 baselines (reference distributed.py; num_learners = multi_td3's actors) --
+    policy_delay: int = 2  # actor and target updates once every policy_delay critic steps
+    # --- erl (Khadka & Tumer 2018; defaults of their code, see cemrl_jax/algos/erl.py) -----------
+    erl_elite_fraction: float = 0.1  # elites = max(1, int(fraction * pop_size))
+    erl_tournament_size: int = 3  # tournament selection among this many random individuals
+    erl_crossover_prob: float = 0.0  # crossover of selected pairs (unselected pairs always cross)
+    erl_mutation_prob: float = 0.9  # probability that an individual (not a new elite) mutates
+    erl_mutation_frac: float = 0.1  # at most this fraction of a weight matrix mutates
+    erl_mutation_std: float = 0.1  # normal mutation: w += N(0, (erl_mutation_std * w)^2)
+    erl_super_mutation_prob: float = 0.05  # per mutated weight: w += N(0, (super_std * w)^2)
+    erl_super_mutation_std: float = 10.0  # strength of a super mutation
+    erl_reset_prob: float = 0.05  # per mutated weight: w <- N(0, 1)
+    erl_sync_period: int = 10  # generations between copies of the DDPG actor into the population
+    erl_num_evals: int = 1  # episodes averaged into one fitness
 
     def __post_init__(self) -> None:
         # Accept lists (e.g. from YAML/CLI) for the tuple fields, but store tuples (hashable).
@@ -71,18 +91,29 @@ class Config:
     @property
     def twin_critic(self) -> bool:
         """TD3 keeps two critics (clipped double Q); DDPG keeps one."""
-        return self.algo != "cem_ddpg"
+        return self.algo not in ("cem_ddpg", "erl")
 
     @property
     def uses_critic(self) -> bool:
-        return self.algo != "cem" and self.num_learners > 0
+        return self.algo != "cem" and (self.num_learners > 0 or self.algo in ("td3", "erl"))
+
+    @property
+    def episodes_per_generation(self) -> int:
+        """Counted episodes one `step` plays at least (importance mixing's reused ones aside)."""
+        if self.algo == "td3":
+            return 1
+        if self.algo == "multi_td3":
+            return self.num_learners
+        if self.algo == "erl":
+            return self.pop_size * self.erl_num_evals + 1
+        return self.pop_size + (self.num_learners if self.action_noise else 0)
 
     @property
     def generation_bound(self) -> int:
         """Most generations train() can need: every episode may end after one step."""
         if self.max_generations > 0:
             return self.max_generations
-        return math.ceil(self.total_steps / self.pop_size) + 1
+        return math.ceil(self.total_steps / self.episodes_per_generation) + 1
 
     def replace(self, **changes: Any) -> Config:
         return dataclasses.replace(self, **changes)
@@ -133,6 +164,60 @@ def _check_types(config: Config) -> None:
 def _require(condition: bool, message: str) -> None:
     if not condition:
         raise ValueError(message)
+
+
+def _check_variants(c: Config) -> None:
+    """The appendices' variants and the baselines' own fields."""
+    _require(
+        not c.importance_mixing or c.algo in ("cem_td3", "cem_ddpg", "cem"),
+        f"importance_mixing=True applies to algo=cem, cem_td3 or cem_ddpg, not algo={c.algo}",
+    )
+    _require(
+        not c.importance_mixing or c.algo == "cem" or c.num_learners < c.pop_size,
+        f"importance_mixing=True needs CEM-only individuals: num_learners={c.num_learners} "
+        f"must be < pop_size={c.pop_size}",
+    )
+    _require(
+        not c.action_noise or c.algo in ("cem_td3", "cem_ddpg"),
+        f"action_noise=True needs learners: algo=cem_td3 or cem_ddpg, not algo={c.algo} "
+        "(td3 and multi_td3 always explore with action_noise_std)",
+    )
+    _require(
+        math.isfinite(c.action_noise_std) and c.action_noise_std >= 0,
+        f"action_noise_std={c.action_noise_std} must be finite and >= 0",
+    )
+    _require(c.policy_delay >= 1, f"policy_delay={c.policy_delay} must be >= 1")
+    _require(
+        c.algo != "multi_td3" or c.num_learners >= 1,
+        f"num_learners={c.num_learners} (the number of actors) must be >= 1 for algo=multi_td3",
+    )
+    for name in (
+        "erl_elite_fraction",
+        "erl_crossover_prob",
+        "erl_mutation_prob",
+        "erl_mutation_frac",
+        "erl_super_mutation_prob",
+        "erl_reset_prob",
+    ):
+        value = getattr(c, name)
+        _require(0.0 <= value <= 1.0, f"{name}={value} must be in [0, 1]")
+    _require(
+        c.erl_super_mutation_prob + c.erl_reset_prob <= 1.0,
+        f"erl_super_mutation_prob={c.erl_super_mutation_prob} + erl_reset_prob="
+        f"{c.erl_reset_prob} must be <= 1",
+    )
+    for name in ("erl_mutation_std", "erl_super_mutation_std"):
+        value = getattr(c, name)
+        _require(math.isfinite(value) and value >= 0, f"{name}={value} must be finite and >= 0")
+    _require(
+        c.erl_tournament_size >= 1, f"erl_tournament_size={c.erl_tournament_size} must be >= 1"
+    )
+    _require(
+        c.algo != "erl" or max(1, int(c.erl_elite_fraction * c.pop_size)) < c.pop_size,
+        f"erl_elite_fraction={c.erl_elite_fraction} leaves no offspring in pop_size={c.pop_size}",
+    )
+    _require(c.erl_sync_period >= 1, f"erl_sync_period={c.erl_sync_period} must be >= 1")
+    _require(c.erl_num_evals >= 1, f"erl_num_evals={c.erl_num_evals} must be >= 1")
 
 
 def _check_values(c: Config) -> None:
@@ -190,6 +275,8 @@ def _check_values(c: Config) -> None:
     )
     _require(c.num_eval_episodes >= 1, f"num_eval_episodes={c.num_eval_episodes} must be >= 1")
     _require(c.max_generations >= 0, f"max_generations={c.max_generations} must be >= 0")
+    _require(c.loop_unroll >= 1, f"loop_unroll={c.loop_unroll} must be >= 1")
+    _check_variants(c)
     # Imported here: envs imports brax, and only this check needs it.
     from cemrl_jax.envs import check_env
 

@@ -97,6 +97,15 @@ def check_env(name: str, backend: str) -> None:
         )
 
 
+def observation_size(env: Env) -> int:
+    """`env.observation_size`, found by tracing `reset` instead of running it.
+
+    Brax's `observation_size` property runs `reset` eagerly, op by op: minutes on CPU for an MJX
+    environment (about two for hopper, where this takes seconds).
+    """
+    return int(jax.eval_shape(env.reset, jax.random.key(0)).obs.shape[-1])
+
+
 def make_env(name: str, backend: str = "mjx") -> Env:
     """The raw environment `name` (a toy environment ignores `backend`)."""
     check_env(name, backend)

@@ -31,13 +31,26 @@ class Episode:
 
 
 def rollout(
-    key: jax.Array, env: Env, policy: PolicyFn, params: Params, episode_length: int
+    key: jax.Array,
+    env: Env,
+    policy: PolicyFn,
+    params: Params,
+    episode_length: int,
+    step_inputs: Any = None,
 ) -> Episode:
-    """Plays one episode of `policy(params, .)` from `env.reset(key)`, without action noise."""
+    """Plays one episode of `policy(params, .)` from `env.reset(key)`, without action noise.
 
-    def step(carry, _):
+    `step_inputs`, when given, is a pytree whose leaves are `[episode_length, ...]` (e.g.
+    pre-sampled exploration noise); the policy is then called as `policy(params, obs, inputs_t)`
+    and the action it returns is what is played and stored.
+    """
+
+    def step(carry, inputs_t):
         state, alive = carry
-        action = policy(params, state.obs)
+        if step_inputs is None:
+            action = policy(params, state.obs)
+        else:
+            action = policy(params, state.obs, inputs_t)
         next_state = env.step(state, action)
         transition = Transition(
             obs=state.obs,
@@ -50,7 +63,7 @@ def rollout(
         return (next_state, still_alive), (transition, alive)
 
     init = (env.reset(key), jnp.bool_(True))
-    _, (transitions, mask) = jax.lax.scan(step, init, length=episode_length)
+    _, (transitions, mask) = jax.lax.scan(step, init, xs=step_inputs, length=episode_length)
     # `where`, not a product: a masked step may hold NaN (e.g. physics after a fall).
     episode_return = jnp.where(mask, transitions.reward, 0.0).sum()
     return Episode(
@@ -58,4 +71,79 @@ def rollout(
         mask=mask,
         episode_return=episode_return,
         length=mask.sum().astype(jnp.int32),
+    )
+
+
+def rollout_batch(
+    keys: jax.Array,
+    env: Env,
+    policy: PolicyFn,
+    batch_params: Params,
+    episode_length: int,
+    step_inputs: Any = None,
+) -> Episode:
+    """`jax.vmap(rollout)` over a batch of policies that stops once every episode has ended.
+
+    One `lax.while_loop` over time steps for the whole batch (the env step vmapped inside), with
+    `episode_length` as the time limit: a generation whose episodes all end after 80 steps costs
+    80 physics steps, not `episode_length`. The valid part of the result equals the fixed-length
+    `rollout` exactly; the slots after the loop stopped are zeros and masked out.
+
+    Args:
+      keys: [batch] reset keys. batch_params: every leaf [batch, ...].
+      step_inputs: optional pytree with leaves [batch, episode_length, ...] (see `rollout`).
+    Returns:
+      An `Episode` whose leaves have a leading [batch] axis.
+    """
+    states = jax.vmap(env.reset)(keys)
+    batch = keys.shape[0]
+
+    def act(params, obs, inputs_t):
+        if step_inputs is None:
+            return policy(params, obs)
+        return policy(params, obs, inputs_t)
+
+    def take_t(t):
+        if step_inputs is None:
+            return None
+        return jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, t, 1, False), step_inputs)
+
+    def transition_of(states, params, t):
+        action = jax.vmap(act)(params, states.obs, take_t(t))
+        next_states = jax.vmap(env.step)(states, action)
+        transition = Transition(
+            obs=states.obs,
+            action=action,
+            reward=next_states.reward,
+            next_obs=next_states.obs,
+            done=next_states.done,
+        )
+        return next_states, transition
+
+    # Output buffers, time-major ([episode_length, batch, ...]) so each step writes one slab.
+    example = jax.eval_shape(lambda s: transition_of(s, batch_params, 0)[1], states)
+    outputs = jax.tree.map(lambda x: jnp.zeros((episode_length, *x.shape), x.dtype), example)
+    mask = jnp.zeros((episode_length, batch), bool)
+
+    def running(carry):
+        t, _, alive, _, _ = carry
+        return (t < episode_length) & alive.any()
+
+    def body(carry):
+        t, states, alive, outputs, mask = carry
+        next_states, transition = transition_of(states, batch_params, t)
+        outputs = jax.tree.map(lambda buf, x: buf.at[t].set(x), outputs, transition)
+        mask = mask.at[t].set(alive)
+        return t + 1, next_states, alive & (next_states.done == 0), outputs, mask
+
+    init = (jnp.int32(0), states, jnp.ones((batch,), bool), outputs, mask)
+    _, _, _, outputs, mask = jax.lax.while_loop(running, body, init)
+    transitions = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), outputs)  # [batch, T, ...]
+    mask = mask.T  # [batch, episode_length]
+    episode_return = jnp.where(mask, transitions.reward, 0.0).sum(axis=1)
+    return Episode(
+        transitions=transitions,
+        mask=mask,
+        episode_return=episode_return,
+        length=mask.sum(axis=1).astype(jnp.int32),
     )

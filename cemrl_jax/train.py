@@ -17,6 +17,12 @@ The evaluated mean actor is the one that generated this population, i.e. the mea
 `total_steps` counted steps before this generation; metrics log it against those steps
 (`eval_env_steps`). Evaluation steps are neither counted nor stored, as in the reference.
 
+Variants (off by default): `importance_mixing` refills the CEM-only slots by the paper's
+Algorithm 2 (cemrl_jax.importance_mixing); reused individuals keep their fitness and are neither
+simulated, counted nor stored (`metrics["num_reused"]`). `action_noise` adds one episode per
+learner with Gaussian action noise to the play batch; it is stored first and counted, and its
+return is logged (`noisy_return`) but is no fitness.
+
 `make_trainer(config)` returns pure `init(key)` and `step(state)`; `make_train(config)` returns
 `train(key)`, the whole run as one `lax.while_loop`, usable as `jax.jit(jax.vmap(train))(keys)`.
 Library code never calls `jax.jit`: the caller chooses the jit boundary.
@@ -32,12 +38,13 @@ from brax.envs.base import Env
 from flax import struct
 
 from cemrl_jax import cem as cem_lib
-from cemrl_jax import replay
+from cemrl_jax import guards, replay
+from cemrl_jax import importance_mixing as mixing_lib
 from cemrl_jax.config import Config
-from cemrl_jax.envs import make_env
+from cemrl_jax.envs import make_env, observation_size
 from cemrl_jax.memory import check_fits
 from cemrl_jax.networks import Actor, make_actor, make_critic
-from cemrl_jax.rollout import Episode, rollout
+from cemrl_jax.rollout import Episode, rollout_batch
 from cemrl_jax.td3 import TD3, CriticState, make_td3
 
 Params = Any
@@ -53,6 +60,7 @@ class TrainState:
     total_steps: jax.Array  # [] int32 counted env steps so far
     actor_steps: jax.Array  # [] int32 counted env steps of the previous generation
     generation: jax.Array  # [] int32 generations completed
+    mixing: mixing_lib.MixingState | None = None  # importance_mixing's archive, else None
 
 
 class Trainer(NamedTuple):
@@ -64,6 +72,27 @@ class Trainer(NamedTuple):
 
 def _take(tree: Params, index) -> Params:
     return jax.tree.map(lambda x: x[index], tree)
+
+
+def fori_loop(num_steps, body, carry, unroll: int = 1):
+    """`lax.fori_loop(0, num_steps, body, carry)` with `unroll` steps per while iteration.
+
+    `num_steps` is traced (it is data-dependent). Each while iteration runs `unroll` steps and
+    keeps a step's result only where its index is < num_steps, so the result is exactly that of
+    the plain loop; fewer iterations mean fewer loop-condition round trips on the GPU.
+    """
+    if unroll == 1:
+        return jax.lax.fori_loop(0, num_steps, body, carry)
+
+    def chunk(c, carry):
+        for j in range(unroll):
+            i = c * unroll + j
+            keep = i < num_steps
+            new = body(i, carry)
+            carry = jax.tree.map(lambda a, b, keep=keep: jnp.where(keep, a, b), new, carry)
+        return carry
+
+    return jax.lax.fori_loop(0, (num_steps + unroll - 1) // unroll, chunk, carry)
 
 
 def critic_block(
@@ -78,7 +107,8 @@ def critic_block(
         critic, loss = td3.update_critic(key_noise, critic, actor_params, batch)
         return critic, key, loss_sum + loss
 
-    critic, _, loss_sum = jax.lax.fori_loop(0, num_steps, body, (critic, key, jnp.zeros(())))
+    init = (critic, key, jnp.zeros(()))
+    critic, _, loss_sum = fori_loop(num_steps, body, init, config.loop_unroll)
     return critic, loss_sum / jnp.maximum(num_steps, 1)
 
 
@@ -95,7 +125,7 @@ def actor_block(
         return actor, key, loss_sum + loss
 
     init = (td3.init_actor(actor_params), key, jnp.zeros(()))
-    actor, _, loss_sum = jax.lax.fori_loop(0, num_steps, body, init)
+    actor, _, loss_sum = fori_loop(num_steps, body, init, config.loop_unroll)
     return actor.params, loss_sum / jnp.maximum(num_steps, 1)
 
 
@@ -146,6 +176,80 @@ def fitness_metrics(config: Config, fitness: jax.Array, num_learners: int) -> Me
     return metrics
 
 
+def play(
+    config: Config, env: Env, actor: Actor, key, pop_params: Params, mean_params: Params
+) -> tuple[Episode, Episode]:
+    """The population's episodes and the mean actor's evaluation episodes, in one vmapped batch.
+
+    Returns (population episodes, evaluation episodes), every leaf [pop_size | num_eval, ...].
+    """
+    pop_size, num_eval = config.pop_size, config.num_eval_episodes
+    eval_params = jax.tree.map(lambda m: jnp.broadcast_to(m, (num_eval, *m.shape)), mean_params)
+    batch_params = jax.tree.map(lambda p, e: jnp.concatenate([p, e]), pop_params, eval_params)
+    keys = jax.random.split(key, pop_size + num_eval)
+    episodes = rollout_batch(keys, env, actor.apply, batch_params, config.episode_length)
+    # every leaf [pop_size + num_eval, episode_length, ...]
+    return _take(episodes, slice(0, pop_size)), _take(episodes, slice(pop_size, None))
+
+
+def play_noisy(
+    config: Config,
+    env: Env,
+    actor: Actor,
+    key,
+    pop_params: Params,
+    mean_params: Params,
+    learner_params: Params,
+) -> tuple[Episode, Episode, Episode]:
+    """`play` plus one episode per learner with Gaussian action noise, in the same batch.
+
+    Returns (population, evaluation, noisy) episodes; every leaf [pop_size | num_eval | L, ...].
+    The noisy actions, clip(pi(s) + N(0, action_noise_std^2)), are the ones played and stored.
+    """
+    pop_size, num_eval, length = config.pop_size, config.num_eval_episodes, config.episode_length
+    num_noisy = jax.tree.leaves(learner_params)[0].shape[0]
+    eval_params = jax.tree.map(lambda m: jnp.broadcast_to(m, (num_eval, *m.shape)), mean_params)
+    batch_params = jax.tree.map(
+        lambda p, e, n: jnp.concatenate([p, e, n]), pop_params, eval_params, learner_params
+    )
+    num = pop_size + num_eval + num_noisy
+    std = jnp.zeros((num,)).at[pop_size + num_eval :].set(config.action_noise_std)
+    key_reset, key_noise = jax.random.split(key)
+    noise = std[:, None, None] * jax.random.normal(key_noise, (num, length, env.action_size))
+
+    def policy(params, obs, noise_t):
+        return jnp.clip(actor.apply(params, obs) + noise_t, -actor.max_action, actor.max_action)
+
+    episodes = rollout_batch(jax.random.split(key_reset, num), env, policy, batch_params, length,
+                             noise)
+    return (
+        _take(episodes, slice(0, pop_size)),
+        _take(episodes, slice(pop_size, pop_size + num_eval)),
+        _take(episodes, slice(pop_size + num_eval, None)),
+    )
+
+
+def mix_population(
+    config: Config, key, state: TrainState, pop_params: Params, num_learners: int
+) -> tuple[Params, jax.Array, jax.Array]:
+    """Importance mixing of the CEM-only slots [num_learners:] (cemrl_jax.importance_mixing).
+
+    Returns the population, `reused` [pop_size] bool (not to be simulated) and the fitness the
+    reused individuals keep [pop_size]. The mixed slots are independent draws of the current
+    distribution (not mirrored). With elitism, the elite keeps the last slot and is simulated, as
+    without mixing.
+    """
+    mixed = mixing_lib.mix(key, state.mixing, state.cem.mean, state.cem.var)
+    pop_params = jax.tree.map(lambda p, m: p.at[num_learners:].set(m), pop_params, mixed.samples)
+    no_learner = jnp.zeros((num_learners,), bool)
+    reused = jnp.concatenate([no_learner, mixed.reused])
+    old_fitness = jnp.concatenate([jnp.zeros((num_learners,)), mixed.fitness])
+    if config.elitism:
+        pop_params = jax.tree.map(lambda p, e: p.at[-1].set(e), pop_params, state.cem.elite)
+        reused = reused.at[-1].set(False)
+    return pop_params, reused, old_fitness
+
+
 CEM_RL_ALGOS = ("cem_td3", "cem_ddpg", "cem")
 
 
@@ -167,7 +271,7 @@ def make_trainer(config: Config) -> Trainer:
 def make_cem_rl_trainer(config: Config) -> Trainer:
     """CEM-TD3 (the paper's CEM-RL), CEM-DDPG and plain CEM, as one generation step."""
     env = make_env(config.env, config.backend)
-    obs_size, action_size = env.observation_size, env.action_size
+    obs_size, action_size = observation_size(env), env.action_size  # no eager reset
     check_fits(config, obs_size, action_size)  # fail before compiling, not with an OOM
     actor = make_actor(config, action_size)
     critic_net = make_critic(config)
@@ -175,7 +279,8 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
     td3 = make_td3(config, actor, critic_net)
     uses_critic = config.uses_critic
     num_learners = config.num_learners if uses_critic else 0
-    pop_size, num_eval = config.pop_size, config.num_eval_episodes
+    mixing, action_noise = config.importance_mixing, config.action_noise
+    num_cem_only = config.pop_size - num_learners
 
     def init(key: jax.Array) -> TrainState:
         key, key_actor, key_critic = jax.random.split(key, 3)
@@ -186,30 +291,28 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
             critic = td3.init_critic(critic_net.init(key_critic, dummy_obs, dummy_action))
             buffer = replay.init(config.buffer_size, obs_size, action_size)
         zero = jnp.zeros((), jnp.int32)
+        cem_state = cem.init(mean_params)
         return TrainState(
-            cem=cem.init(mean_params),
+            cem=cem_state,
             critic=critic,
             replay=buffer,
             key=key,
             total_steps=zero,
             actor_steps=zero,
             generation=zero,
+            mixing=(
+                mixing_lib.init(cem_state.mean, cem_state.var, num_cem_only) if mixing else None
+            ),
         )
-
-    def play(key, pop_params: Params, mean_params: Params) -> tuple[Episode, Episode]:
-        """Population episodes and the mean actor's evaluation episodes, in one vmapped batch."""
-        eval_params = jax.tree.map(lambda m: jnp.broadcast_to(m, (num_eval, *m.shape)), mean_params)
-        batch_params = jax.tree.map(lambda p, e: jnp.concatenate([p, e]), pop_params, eval_params)
-        keys = jax.random.split(key, pop_size + num_eval)
-        episodes = jax.vmap(lambda k, p: rollout(k, env, actor.apply, p, config.episode_length))(
-            keys, batch_params
-        )  # every leaf [pop_size + num_eval, episode_length, ...]
-        return _take(episodes, slice(0, pop_size)), _take(episodes, slice(pop_size, None))
 
     def step(state: TrainState) -> tuple[TrainState, Metrics]:
         key, key_ask, key_grad, key_play = jax.random.split(state.key, 4)
         pop_params = cem.ask(key_ask, state.cem)  # every leaf [pop_size, ...]
         critic, buffer, metrics = state.critic, state.replay, {}
+        if mixing:  # its own key stream, so runs without mixing are unchanged
+            pop_params, reused, old_fitness = mix_population(
+                config, jax.random.fold_in(key_ask, 1), state, pop_params, num_learners
+            )
 
         if uses_critic:
             learning = state.total_steps > config.start_steps
@@ -220,12 +323,40 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
             )
             pop_params = jax.tree.map(lambda p, t: p.at[:num_learners].set(t), pop_params, trained)
 
-        pop_episodes, eval_episodes = play(key_play, pop_params, state.cem.mean)
+        if action_noise:
+            pop_episodes, eval_episodes, noisy_episodes = play_noisy(
+                config, env, actor, key_play, pop_params, state.cem.mean, trained
+            )
+        else:
+            pop_episodes, eval_episodes = play(
+                config, env, actor, key_play, pop_params, state.cem.mean
+            )
         fitness = pop_episodes.episode_return  # [pop_size]
         counted = pop_episodes.length.sum()
+        stored, store_mask = pop_episodes.transitions, pop_episodes.mask
+        if mixing:  # reused individuals keep their fitness and are neither counted nor stored
+            fitness = jnp.where(reused, old_fitness, fitness)
+            counted = jnp.where(reused, 0, pop_episodes.length).sum()
+            store_mask = store_mask & ~reused[:, None]
+        if action_noise:  # stored first and counted, as the reference's n_noisy episodes
+            counted = counted + noisy_episodes.length.sum()
+            stored = jax.tree.map(
+                lambda n, p: jnp.concatenate([n, p]), noisy_episodes.transitions, stored
+            )
+            store_mask = jnp.concatenate([noisy_episodes.mask, store_mask])
         if uses_critic:
-            buffer = replay.add(buffer, pop_episodes.transitions, pop_episodes.mask)
+            buffer = replay.add(buffer, stored, store_mask)
         cem_state = cem.tell(state.cem, pop_params, fitness)
+        mixing_state = None
+        if mixing:  # this generation's CEM-only individuals, drawn from the mean/var it used
+            valid = jnp.arange(num_cem_only) != (num_cem_only - 1 if config.elitism else -1)
+            mixing_state = mixing_lib.MixingState(
+                samples=_take(pop_params, slice(num_learners, None)),
+                fitness=fitness[num_learners:],
+                valid=valid,
+                mean=state.cem.mean,
+                var=state.cem.var,
+            )
 
         new_state = TrainState(
             cem=cem_state,
@@ -235,7 +366,12 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
             total_steps=state.total_steps + counted,
             actor_steps=counted,
             generation=state.generation + 1,
+            mixing=mixing_state,
         )
+        if mixing:
+            metrics["num_reused"] = reused.sum()
+        if action_noise:
+            metrics["noisy_return"] = noisy_episodes.episode_return.mean()
         metrics = {
             "generation": new_state.generation,
             "env_steps": new_state.total_steps,
@@ -247,6 +383,21 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
             "var_mean": cem_lib.tree_mean(cem_state.var),
             "damp": cem_state.damp,
         }
+        # One bit per quantity that holds a NaN/Inf (0 = all finite); see cemrl_jax.guards.
+        metrics["nonfinite"] = guards.nonfinite_mask(
+            {
+                "mean_params": cem_state.mean,
+                "variance": cem_state.var,
+                "population": pop_params,
+                "critic_params": None if critic is None else critic.params,
+                "target_critic_params": None if critic is None else critic.target_params,
+                "critic_loss": metrics.get("critic_loss"),
+                "actor_loss": metrics.get("actor_loss"),
+                "fitness": fitness,
+                "eval_return": eval_episodes.episode_return,
+                "transitions": guards.valid_only(stored, store_mask),  # what is stored
+            }
+        )
         return new_state, metrics
 
     return Trainer(init=init, step=step, env=env, actor=actor)

@@ -8,7 +8,11 @@ from __future__ import annotations
 
 from cemrl_jax.config import Config
 
-_MODULES: dict[str, str] = {}  # algo name -> module under cemrl_jax.algos
+_MODULES: dict[str, str] = {  # algo name -> module under cemrl_jax.algos
+    "td3": "multi_td3",  # one actor
+    "multi_td3": "multi_td3",
+    "erl": "erl",
+}
 
 
 def make_algo_trainer(config: Config):

@@ -1,0 +1,140 @@
+"""The latency floor of one CEM-TD3 generation, measured piece by piece.
+
+One paper-faithful generation on a 1000-step task is ~1000 sequential env steps (the population
+and the mean actor's evaluation episodes batched), actor_steps ~ 10,000 sequential critic steps
+and 10,000 sequential steps of the vmapped learners' actor updates. Each of those pieces is timed
+here alone, inside a `lax.scan`/`fori_loop` exactly as train.py runs it; the floor of a generation
+is their sum. `throughput.py` shows each measured phase as a multiple of this floor.
+
+    python -m benchmarks.floor --envs ant,halfcheetah,hopper --json out/floor.json
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.common import header, median_time, table, write_json
+from cemrl_jax import Config, replay
+from cemrl_jax import train as train_lib
+from cemrl_jax.envs import make_env
+from cemrl_jax.networks import make_actor, make_critic
+from cemrl_jax.td3 import make_td3
+
+
+def env_step_seconds(name: str, backend: str, batch: int, steps: int = 200) -> float:
+    """Seconds per vmapped `env.step` at `batch`, inside a `lax.scan` of `steps` steps."""
+    env = make_env(name, backend)
+    key = jax.random.key(0)
+    states = jax.vmap(env.reset)(jax.random.split(key, batch))
+    actions = jax.random.uniform(key, (batch, env.action_size), minval=-1, maxval=1)
+
+    @jax.jit
+    def run(states):
+        def body(s, _):
+            return jax.vmap(env.step)(s, actions), None
+
+        return jax.lax.scan(body, states, length=steps)[0].obs
+
+    return median_time(run, states, repeats=3) / steps
+
+
+def random_buffer(key, config: Config, obs_size: int, action_size: int) -> replay.ReplayState:
+    """A full buffer of random transitions (sampling cost does not depend on the values)."""
+    n = config.buffer_size
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    data = replay.Transition(
+        obs=jax.random.normal(k1, (n, obs_size)),
+        action=jax.random.uniform(k2, (n, action_size), minval=-1, maxval=1),
+        reward=jax.random.normal(k3, (n,)),
+        next_obs=jax.random.normal(k4, (n, obs_size)),
+        done=jnp.zeros((n,)),
+    )
+    return replay.ReplayState(data=data, insert_pos=jnp.int32(0), size=jnp.int32(n))
+
+
+def learner_step_seconds(config: Config, obs_size: int, action_size: int, steps: int = 2000):
+    """Seconds per critic step and per vmapped actor step (num_learners actors), as in train.py."""
+    key = jax.random.key(0)
+    actor, critic_net = make_actor(config, action_size), make_critic(config)
+    td3 = make_td3(config, actor, critic_net)
+    buffer = random_buffer(key, config, obs_size, action_size)
+    obs, act = jnp.zeros((obs_size,)), jnp.zeros((action_size,))
+    actor_params = actor.init(key, obs)
+    learners = jax.vmap(lambda k: actor.init(k, obs))(jax.random.split(key, config.num_learners))
+    critic = td3.init_critic(critic_net.init(key, obs, act))
+    num_steps = jnp.int32(steps)  # traced, as in train.py (a while loop, not a static scan)
+
+    critic_fn = jax.jit(
+        lambda c, n: train_lib.critic_block(td3, config, key, c, buffer, actor_params, n)[0]
+    )
+    actor_fn = jax.jit(
+        lambda a, n: jax.vmap(
+            lambda k, p: train_lib.actor_block(td3, config, k, p, critic.params, buffer, n)[0]
+        )(jax.random.split(key, config.num_learners), a)
+    )
+    empty_fn = jax.jit(lambda x, n: jax.lax.fori_loop(0, n, lambda i, x: x + 1.0, x))
+    critic_s = median_time(critic_fn, critic, num_steps, repeats=3) / steps
+    actor_s = median_time(actor_fn, learners, num_steps, repeats=3) / steps
+    empty_s = median_time(empty_fn, jnp.zeros(()), num_steps, repeats=3) / steps
+    return critic_s, actor_s, empty_s
+
+
+def generation_floor(env_s: float, critic_s: float, actor_s: float, config: Config,
+                     actor_steps: int) -> float:
+    """Seconds of the latency floor of one generation with `actor_steps` gradient steps."""
+    critic_steps = (actor_steps // config.num_learners) * config.num_learners
+    return config.episode_length * env_s + critic_steps * critic_s + actor_steps * actor_s
+
+
+def measure(envs, backend: str, config: Config, parts=("env", "learner")) -> list[dict]:
+    rows = []
+    batch = config.pop_size + config.num_eval_episodes
+    learner = None
+    for name in envs:
+        env = make_env(name, backend)
+        env_s = env_step_seconds(name, backend, batch) if "env" in parts else float("nan")
+        if "learner" in parts and learner is None:  # the same sizes within a few inputs
+            learner = learner_step_seconds(config, env.observation_size, env.action_size)
+        critic_s, actor_s, empty_s = learner or (float("nan"),) * 3
+        actor_steps = config.pop_size * config.episode_length
+        rows.append({
+            "env": name,
+            "backend": backend,
+            "batch": batch,
+            "env_step_ms": 1e3 * env_s,
+            "critic_step_us": 1e6 * critic_s,
+            "actor_step_us": 1e6 * actor_s,
+            "empty_iter_us": 1e6 * empty_s,
+            "gen_floor_s": generation_floor(env_s, critic_s, actor_s, config, actor_steps),
+            "run_floor_s (1M)": generation_floor(env_s, critic_s, actor_s, config, actor_steps)
+            * config.total_steps / actor_steps,
+        })
+    return rows
+
+
+COLUMNS = ["env", "backend", "batch", "env_step_ms", "critic_step_us", "actor_step_us",
+           "empty_iter_us", "gen_floor_s", "run_floor_s (1M)"]
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", default="ant,halfcheetah,hopper")
+    parser.add_argument("--backend", default="mjx")
+    parser.add_argument("--loop-unroll", type=int, default=1)
+    parser.add_argument("--parts", default="env,learner")
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+    config = Config(loop_unroll=args.loop_unroll)
+    rows = measure(args.envs.split(","), args.backend, config, args.parts.split(","))
+    print(header())
+    print(f"loop_unroll={args.loop_unroll}")
+    print(table(rows, COLUMNS))
+    write_json(args.json, {"rows": rows, "loop_unroll": args.loop_unroll})
+    return rows
+
+
+if __name__ == "__main__":
+    main()

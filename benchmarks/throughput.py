@@ -1,0 +1,272 @@
+"""End-to-end throughput of CEM-TD3: seconds per generation, counted env steps per second, compile
+time apart, a per-phase breakdown against the latency floor, and the straightforward baseline.
+
+A timed generation has the shape of a generation deep into a 1M-step run: learning is on and
+`actor_steps = pop_size * episode_length` (every episode runs to the time limit), whatever the
+episodes of the benchmark itself do. The replay buffer is pre-filled with random transitions.
+
+    python -m benchmarks.throughput --envs ant,halfcheetah,hopper --seeds 1,10 --json out/tp.json
+
+Scaling rows (`--pops 100,1000`) keep `num_learners=5` and time the phases that grow with the
+population (rollouts, buffer insert, CEM); the gradient phase does not depend on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.common import header, median_time, table, timed_compile, write_json
+from benchmarks.floor import env_step_seconds, learner_step_seconds, random_buffer
+from cemrl_jax import Config, make_trainer, replay
+from cemrl_jax import cem as cem_lib
+from cemrl_jax import train as train_lib
+from cemrl_jax.networks import make_actor, make_critic
+from cemrl_jax.td3 import make_td3
+
+
+def learning_state(trainer, config: Config, key, num_seeds: int):
+    """A state `num_seeds` wide, learning on, full buffer, actor_steps of a 1000-step task."""
+    env = trainer.env
+
+    def one(k):
+        state = trainer.init(k)
+        buffer = random_buffer(k, config, env.observation_size, env.action_size)
+        return state.replace(
+            replay=buffer,
+            total_steps=jnp.int32(config.start_steps + 1),
+            actor_steps=jnp.int32(config.pop_size * config.episode_length),
+        )
+
+    keys = jax.random.split(key, num_seeds)
+    return jax.jit(jax.vmap(one))(keys)
+
+
+def end_to_end(config: Config, num_seeds: int, generations: int) -> dict:
+    trainer = make_trainer(config)
+    full = jnp.int32(config.pop_size * config.episode_length)
+
+    def step(state):
+        state, metrics = jax.vmap(trainer.step)(state)
+        # Keep the 1M-step-run shape: every generation trains on pop_size * T steps.
+        state = state.replace(actor_steps=jnp.full_like(state.actor_steps, full))
+        return state, metrics
+
+    state = learning_state(trainer, config, jax.random.key(0), num_seeds)
+    step_jit = jax.jit(step, donate_argnums=0)
+    compiled, compile_s = timed_compile(step_jit, state)
+    state, _ = compiled(state)  # warm-up
+    jax.block_until_ready(state)
+    start = time.perf_counter()
+    for _ in range(generations):
+        state, metrics = compiled(state)
+    jax.block_until_ready(state)
+    gen_s = (time.perf_counter() - start) / generations
+    counted = float(metrics["env_steps"].mean() - metrics["eval_env_steps"].mean())
+    return {
+        "compile_s": compile_s,
+        "gen_s": gen_s,
+        "counted_steps_per_gen": counted,
+        "env_steps_per_s": counted * num_seeds / gen_s,
+        "run_1M_s": gen_s * config.total_steps / (config.pop_size * config.episode_length),
+    }
+
+
+def phases(config: Config) -> dict:
+    """Seconds of each phase of one generation, each jitted alone (one seed)."""
+    trainer = make_trainer(config)
+    env, actor = trainer.env, trainer.actor
+    key = jax.random.key(1)
+    state = jax.tree.map(lambda x: x[0], learning_state(trainer, config, key, 1))
+    cem = cem_lib.make_cem(config)
+    pop = jax.jit(cem.ask)(key, state.cem)
+    out = {}
+
+    play = jax.jit(lambda k, p, m: train_lib.play(config, env, actor, k, p, m))
+    out["rollouts_s"] = median_time(play, key, pop, state.cem.mean, repeats=3)
+    pop_eps, _ = play(key, pop, state.cem.mean)
+    add = jax.jit(replay.add)
+    out["buffer_add_s"] = median_time(add, state.replay, pop_eps.transitions, pop_eps.mask)
+    fitness = pop_eps.episode_return
+    cem_fn = jax.jit(lambda k, s, f: (cem.ask(k, s), cem.tell(s, pop, f)))
+    out["cem_s"] = median_time(cem_fn, key, state.cem, fitness)
+
+    if config.uses_critic:
+        td3 = make_td3(config, actor, make_critic(config))
+        learners = jax.tree.map(lambda p: p[: config.num_learners], pop)
+        actor_steps = state.actor_steps
+
+        def critic_only(critic):
+            n = actor_steps // config.num_learners
+
+            def block(c, inputs):
+                k, a = inputs
+                c, _ = train_lib.critic_block(td3, config, k, c, state.replay, a, n)
+                return c, c.params
+
+            keys = jax.random.split(key, config.num_learners)
+            return jax.lax.scan(block, critic, (keys, learners))
+
+        grad = jax.jit(
+            lambda k, c: train_lib.gradient_phase(
+                td3, config, k, learners, c, state.replay, actor_steps
+            )
+        )
+        out["critic_blocks_s"] = median_time(jax.jit(critic_only), state.critic, repeats=3)
+        out["gradient_phase_s"] = median_time(grad, key, state.critic, repeats=3)
+        out["actor_blocks_s"] = out["gradient_phase_s"] - out["critic_blocks_s"]
+    return out
+
+
+def baseline(config: Config, episode_steps: int = 100, updates: int = 300) -> dict:
+    """The straightforward port, timed by its pieces and extrapolated to one generation.
+
+    A Python loop over learners and updates, each update one jitted call; rollouts one individual
+    at a time, one jitted `env.step` per Python iteration (as a gym loop would).
+    """
+    trainer = make_trainer(config)
+    env, actor = trainer.env, trainer.actor
+    critic_net = make_critic(config)
+    td3 = make_td3(config, actor, critic_net)
+    key = jax.random.key(2)
+    obs0, act0 = jnp.zeros((env.observation_size,)), jnp.zeros((env.action_size,))
+    params = actor.init(key, obs0)
+    buffer = random_buffer(key, config, env.observation_size, env.action_size)
+    critic = td3.init_critic(critic_net.init(key, obs0, act0))
+    actor_state = td3.init_actor(params)
+
+    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    policy = jax.jit(actor.apply)
+    s = reset(key)
+    jax.block_until_ready(step(s, policy(params, s.obs)))
+    start = time.perf_counter()
+    for _ in range(episode_steps):
+        s = step(s, policy(params, s.obs))
+    jax.block_until_ready(s.obs)
+    env_call_s = (time.perf_counter() - start) / episode_steps
+
+    sample = jax.jit(replay.sample, static_argnums=2)
+    upd_c = jax.jit(td3.update_critic)
+    upd_a = jax.jit(td3.update_actor)
+    batch = sample(key, buffer, config.batch_size)
+    jax.block_until_ready((upd_c(key, critic, params, batch), upd_a(actor_state, critic.params, batch)))
+    start = time.perf_counter()
+    for i in range(updates):
+        k = jax.random.fold_in(key, i)
+        critic, _ = upd_c(k, critic, params, sample(k, buffer, config.batch_size))
+    jax.block_until_ready(critic)
+    critic_call_s = (time.perf_counter() - start) / updates
+    start = time.perf_counter()
+    for i in range(updates):
+        k = jax.random.fold_in(key, i)
+        actor_state, _ = upd_a(actor_state, critic.params, sample(k, buffer, config.batch_size))
+    jax.block_until_ready(actor_state)
+    actor_call_s = (time.perf_counter() - start) / updates
+
+    actor_steps = config.pop_size * config.episode_length
+    gen_s = (
+        (config.pop_size + config.num_eval_episodes) * config.episode_length * env_call_s
+        + actor_steps * critic_call_s
+        + config.num_learners * actor_steps * actor_call_s
+    )
+    return {
+        "env_call_ms": 1e3 * env_call_s,
+        "critic_call_us": 1e6 * critic_call_s,
+        "actor_call_us": 1e6 * actor_call_s,
+        "baseline_gen_s": gen_s,
+    }
+
+
+def parse_overrides(pairs) -> dict:
+    """`["episode_length=100", "actor_hidden=[64,64]"]` -> typed Config overrides."""
+    import ast
+
+    out = {}
+    for pair in pairs:
+        key, _, value = pair.partition("=")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", default="ant,halfcheetah,hopper")
+    parser.add_argument("--backend", default="mjx")
+    parser.add_argument("--seeds", default="1,10")
+    parser.add_argument("--pops", default="10", help="population sizes; >10 = scaling rows")
+    parser.add_argument("--generations", type=int, default=2)
+    parser.add_argument("--loop-unroll", type=int, default=1)
+    parser.add_argument("--no-phases", action="store_true")
+    parser.add_argument("--no-baseline", action="store_true")
+    parser.add_argument("--set", nargs="*", default=[], help="Config overrides key=value")
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+    overrides = parse_overrides(args.set)
+
+    rows, phase_rows, base_rows = [], [], []
+    for name in args.envs.split(","):
+        config = Config(env=name, backend=args.backend, loop_unroll=args.loop_unroll, **overrides)
+        env_s = env_step_seconds(name, args.backend, config.pop_size + config.num_eval_episodes)
+        critic_s, actor_s, _ = learner_step_seconds(
+            config, *(lambda e: (e.observation_size, e.action_size))(make_trainer(config).env)
+        )
+        actor_steps = config.pop_size * config.episode_length
+        floor = {
+            "rollouts_s": config.episode_length * env_s,
+            "critic_blocks_s": actor_steps * critic_s,
+            "actor_blocks_s": actor_steps * actor_s,
+        }
+        for num_seeds in map(int, args.seeds.split(",")):
+            r = end_to_end(config, num_seeds, args.generations)
+            floor_gen = sum(floor.values())
+            rows.append({"env": name, "seeds": num_seeds, "pop": config.pop_size, **r,
+                         "gen_floor_s": floor_gen, "x_floor": r["gen_s"] / floor_gen})
+            print(rows[-1], flush=True)
+        if not args.no_phases:
+            p = phases(config)
+            row = {"env": name, "pop": config.pop_size}
+            for k, v in p.items():
+                row[k] = v
+                if k in floor:
+                    row[k.replace("_s", "_x_floor")] = v / floor[k]
+            phase_rows.append(row)
+            print(row, flush=True)
+        for pop in map(int, args.pops.split(",")):
+            if pop == config.pop_size:
+                continue
+            big = config.replace(pop_size=pop, num_elites=pop // 2)
+            p = phases(big.replace(num_learners=0, algo="cem"))
+            phase_rows.append({"env": name, "pop": pop, **p})
+            print(phase_rows[-1], flush=True)
+        if not args.no_baseline:
+            b = baseline(config)
+            ours = next(r["gen_s"] for r in rows if r["env"] == name and r["seeds"] == 1)
+            base_rows.append({"env": name, **b, "ours_gen_s": ours,
+                              "speedup": b["baseline_gen_s"] / ours})
+            print(base_rows[-1], flush=True)
+
+    print(header())
+    print(f"loop_unroll={args.loop_unroll}\n")
+    print(table(rows, ["env", "seeds", "pop", "compile_s", "gen_s", "env_steps_per_s",
+                       "run_1M_s", "gen_floor_s", "x_floor"]))
+    if phase_rows:
+        print()
+        print(table(phase_rows, ["env", "pop", "rollouts_s", "rollouts_x_floor", "critic_blocks_s",
+                                 "critic_blocks_x_floor", "actor_blocks_s", "actor_blocks_x_floor",
+                                 "buffer_add_s", "cem_s"]))
+    if base_rows:
+        print()
+        print(table(base_rows, ["env", "env_call_ms", "critic_call_us", "actor_call_us",
+                                "baseline_gen_s", "ours_gen_s", "speedup"]))
+    write_json(args.json, {"end_to_end": rows, "phases": phase_rows, "baseline": base_rows,
+                           "loop_unroll": args.loop_unroll})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,169 @@
+"""TD3 and multi-actor TD3, the baselines as the CEM-RL authors ran them (their distributed.py).
+
+`algo=td3` is one actor; `algo=multi_td3` is the paper's ablation: `num_learners` (5) actors,
+each randomly initialised (PyTorch-default init, independently), sharing one twin critic, no CEM.
+Networks are CEM-RL's (tanh actor, leaky-ReLU critic; `actor_activation`, `layer_norm` apply).
+
+One `step` is one round of the reference loop:
+  1. play     every actor plays one episode with Gaussian action noise N(0, action_noise_std^2)
+              (0.1), clipped to the action bounds; while counted steps < start_steps (10,000,
+              checked at the start of the round, as in the reference) the actions are uniformly
+              random instead. In the same vmapped batch, every actor also plays
+              `num_eval_episodes` (10) deterministic evaluation episodes (neither counted nor
+              stored);
+  2. store    the exploration transitions enter the replay buffer, actor by actor;
+  3. train    with n = the round's counted steps, actor i = 0..A-1 in turn runs n TD3 iterations:
+              a critic step (batch 100, target actions from its target actor + clipped noise 0.2 /
+              0.5, y = r + 0.99 (1 - d) min Q'), and every `policy_delay` (2) iterations an actor
+              step (-Q1, its own persistent Adam) and the Polyak updates (tau 0.005) of the target
+              critic and of its target actor. The reference trains from the first round on.
+
+Sequential vs vmapped: the episodes (exploration and evaluation, all actors) are one vmapped
+batch; the training is sequential, as in the reference: the actors share the critic and each
+actor's iterations interleave critic and actor steps, so actor i+1 needs the critic as actor i
+left it (a `lax.scan` over actors, a `fori_loop` over iterations; A*n critic steps a round).
+
+Evaluation: the reference evaluates every actor over 10 episodes whenever 5,000 counted steps
+have passed since its last evaluation. We evaluate every round (the episodes ride in the same
+batch, so this costs no sequential time) the actors as they are at the start of the round, i.e.
+after the previous round's training, and log them against `eval_env_steps` = the counted steps
+before the round; a reader keeps the rows that cross a 5,000-step boundary to get the reference's
+grid. `eval_return` is the mean over actors of each actor's mean return (the reference's
+"average_score"), `eval_return_best` the best actor's ("best_score").
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cemrl_jax import guards, replay
+from cemrl_jax.algos import common
+from cemrl_jax.config import Config
+from cemrl_jax.envs import make_env
+from cemrl_jax.memory import check_fits
+from cemrl_jax.networks import make_actor, make_critic
+from cemrl_jax.td3 import ActorState, CriticState, make_td3
+from cemrl_jax.train import Trainer
+
+Params = Any
+
+
+@struct.dataclass
+class MultiTD3State:
+    actors: ActorState  # every leaf [num_actors, ...]: parameters and their persistent Adam
+    target_actors: Params  # every leaf [num_actors, ...]
+    critic: CriticState  # shared twin critic, its target and its Adam
+    replay: replay.ReplayState
+    policy_params: Params  # the actor to deploy: the latest one that evaluated best
+    key: jax.Array
+    total_steps: jax.Array  # [] int32 counted env steps so far
+    generation: jax.Array  # [] int32 rounds completed
+
+
+def num_actors(config: Config) -> int:
+    return 1 if config.algo == "td3" else config.num_learners
+
+
+def make_trainer(config: Config) -> Trainer:
+    """Pure `init(key)` and `step(state)` (one round) of TD3 / multi-actor TD3, for one seed."""
+    env = make_env(config.env, config.backend)
+    obs_size, action_size = env.observation_size, env.action_size
+    check_fits(config, obs_size, action_size)
+    actor = make_actor(config, action_size)
+    critic_net = make_critic(config)
+    td3 = make_td3(config, actor, critic_net)
+    num, num_eval, length = num_actors(config), config.num_eval_episodes, config.episode_length
+
+    def init(key: jax.Array) -> MultiTD3State:
+        key, key_actors, key_critic = jax.random.split(key, 3)
+        dummy_obs, dummy_action = jnp.zeros((obs_size,)), jnp.zeros((action_size,))
+        params = jax.vmap(lambda k: actor.init(k, dummy_obs))(jax.random.split(key_actors, num))
+        zero = jnp.zeros((), jnp.int32)
+        return MultiTD3State(
+            actors=jax.vmap(td3.init_actor)(params),
+            target_actors=params,
+            critic=td3.init_critic(critic_net.init(key_critic, dummy_obs, dummy_action)),
+            replay=replay.init(config.buffer_size, obs_size, action_size),
+            policy_params=common.take(params, 0),
+            key=key,
+            total_steps=zero,
+            generation=zero,
+        )
+
+    def play(key, params: Params, random_phase: jax.Array):
+        """[num] exploration episodes and [num * num_eval] evaluation episodes, one batch."""
+        key_noise, key_play = jax.random.split(key)
+        batch_params = common.concat(
+            params, jax.tree.map(lambda x: jnp.repeat(x, num_eval, 0), params)
+        )
+        noise = config.action_noise_std * jax.random.normal(key_noise, (num, length, action_size))
+        noise = jnp.concatenate([noise, jnp.zeros((num * num_eval, length, action_size))])
+        random = jnp.concatenate(
+            [jnp.broadcast_to(random_phase, (num,)), jnp.zeros((num * num_eval,), bool)]
+        )
+        episodes = common.play(key_play, env, actor, length, batch_params, noise, random)
+        return common.take(episodes, slice(0, num)), common.take(episodes, slice(num, None))
+
+    def step(state: MultiTD3State) -> tuple[MultiTD3State, dict[str, jax.Array]]:
+        key, key_play, key_train = jax.random.split(state.key, 3)
+        random_phase = state.total_steps < config.start_steps
+        explore, evaluation = play(key_play, state.actors.params, random_phase)
+        buffer = replay.add(state.replay, explore.transitions, explore.mask)
+        counted = explore.length.sum()
+
+        def train_one(critic, inputs):
+            key_i, actor_i, target_i = inputs
+            critic, actor_i, target_i, metrics = common.td3_iterations(
+                td3, config, key_i, critic, actor_i, target_i, buffer, counted, config.policy_delay
+            )
+            return critic, (actor_i, target_i, metrics)
+
+        critic, (actors, targets, train_metrics) = jax.lax.scan(
+            train_one,
+            state.critic,
+            (jax.random.split(key_train, num), state.actors, state.target_actors),
+        )
+        returns = evaluation.episode_return.reshape(num, num_eval)  # [num_actors, num_eval]
+        best = jnp.argmax(returns.mean(axis=1))
+        new_state = MultiTD3State(
+            actors=actors,
+            target_actors=targets,
+            critic=critic,
+            replay=buffer,
+            policy_params=common.take(actors.params, best),
+            key=key,
+            total_steps=state.total_steps + counted,
+            generation=state.generation + 1,
+        )
+        metrics = {
+            "generation": new_state.generation,
+            "env_steps": new_state.total_steps,
+            "eval_env_steps": state.total_steps,
+            "eval_return": returns.mean(),
+            "eval_return_std": returns.std(),
+            "eval_return_best": returns.mean(axis=1).max(),
+            "explore_return": explore.episode_return.mean(),
+            "random_phase": random_phase,
+            "critic_loss": train_metrics["critic_loss"].mean(),
+            "actor_loss": train_metrics["actor_loss"].mean(),
+            "critic_steps": counted * num,
+        }
+        metrics["nonfinite"] = guards.nonfinite_mask(
+            {
+                "population": actors.params,
+                "critic_params": critic.params,
+                "target_critic_params": critic.target_params,
+                "critic_loss": metrics["critic_loss"],
+                "actor_loss": metrics["actor_loss"],
+                "fitness": explore.episode_return,
+                "eval_return": evaluation.episode_return,
+                "transitions": guards.valid_only(explore.transitions, explore.mask),
+            }
+        )
+        return new_state, metrics
+
+    return Trainer(init=init, step=step, env=env, actor=actor)

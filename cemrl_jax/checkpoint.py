@@ -1,0 +1,270 @@
+"""Checkpoints of a whole training state (orbax), and the trained policy (flax msgpack + JSON).
+
+A checkpoint is one orbax step directory `<directory>/<generation>/` with two items:
+  arrays  every array leaf of the state, in `jax.tree` order, plus any extra arrays (the runner
+          stores the metrics so far there);
+  meta    JSON: each leaf's path, shape and dtype, and the caller's metadata (config, seeds, ...).
+Leaves are stored by position, so any pytree works (flax dataclasses, `None` fields such as the
+critic of `algo=cem`, typed PRNG keys, which are stored as their key data). Restoring checks the
+saved paths, shapes and dtypes against the state the current config would build *before* reading
+any array, and names every leaf that differs.
+
+Orbax writes a checkpoint into `<generation>.orbax-checkpoint-tmp-*` and renames it when complete
+(an atomic rename on a local disk), so a process killed mid-write leaves a temporary directory that
+is never listed as a checkpoint, and is removed the next time a `Checkpointer` opens the directory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+FORMAT_VERSION = 1
+PyTree = Any
+
+
+@dataclass(frozen=True)
+class Restored:
+    state: PyTree  # like the target, on the default device
+    arrays: dict[str, np.ndarray]  # the extra arrays passed to `save`
+    meta: dict[str, Any]  # the metadata passed to `save`
+    generation: int
+
+
+def _is_key(x) -> bool:
+    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _host_copy(x) -> np.ndarray:
+    """A host copy that shares no memory with a device buffer (which may later be donated)."""
+    if _is_key(x):
+        x = jax.random.key_data(x)
+    return np.array(x, copy=True)
+
+
+def _leaf_specs(state: PyTree) -> list[dict[str, Any]]:
+    """Path, shape, dtype (and PRNG implementation) of each leaf, for `meta`."""
+    specs = []
+    for path, leaf in jax.tree_util.tree_flatten_with_path(state)[0]:
+        spec = {"path": jax.tree_util.keystr(path).lstrip("."), "shape": list(leaf.shape)}
+        if _is_key(leaf):
+            spec["dtype"] = str(leaf.dtype)  # e.g. key<fry>; stored as its uint32 key data
+        else:
+            spec["dtype"] = np.dtype(leaf.dtype).name
+        specs.append(spec)
+    return specs
+
+
+def _shape_errors(saved: list[dict], expected: list[dict]) -> list[str]:
+    saved_by_path = {s["path"]: s for s in saved}
+    expected_by_path = {s["path"]: s for s in expected}
+    errors = []
+    for path, spec in expected_by_path.items():
+        old = saved_by_path.get(path)
+        if old is None:
+            errors.append(f"{path} is not in the checkpoint")
+        elif old["shape"] != spec["shape"] or old["dtype"] != spec["dtype"]:
+            errors.append(
+                f"{path}: checkpoint has {old['dtype']}{old['shape']}, "
+                f"this config needs {spec['dtype']}{spec['shape']}"
+            )
+    errors += [
+        f"{p} is in the checkpoint but not in this config"
+        for p in saved_by_path
+        if p not in expected_by_path
+    ]
+    return errors
+
+
+class Checkpointer:
+    """Saves and restores a training state under `directory`, keeping the last `max_to_keep`.
+
+    `save` copies the state to host memory before returning (so the caller may donate the device
+    buffers at once) and, with `async_save`, writes in a background thread; call `wait` or
+    `close` before the process exits.
+    """
+
+    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 3, async_save: bool = True):
+        import orbax.checkpoint as ocp
+
+        self._ocp = ocp
+        self.directory = Path(directory).absolute()
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=max_to_keep,
+            enable_async_checkpointing=async_save,
+            cleanup_tmp_directories=True,  # remove what a killed process left half-written
+            create=True,
+        )
+        self._manager = ocp.CheckpointManager(
+            self.directory, options=options, item_names=("arrays", "meta")
+        )
+        # Orbax removes the leftovers in the background (and waits before its first save); wait
+        # now, so that the directory holds complete checkpoints only once this returns.
+        await_cleanup = getattr(self._manager, "_maybe_await_cleanup_tmp_directory", None)
+        if await_cleanup is not None:
+            await_cleanup()
+
+    def all(self) -> list[int]:
+        """Generations of the complete checkpoints, oldest first."""
+        self._manager.reload()
+        return sorted(self._manager.all_steps())
+
+    def latest(self) -> int | None:
+        steps = self.all()
+        return steps[-1] if steps else None
+
+    def save(
+        self,
+        generation: int,
+        state: PyTree,
+        arrays: dict[str, np.ndarray] | None = None,
+        meta: dict[str, Any] | None = None,
+    ) -> None:
+        ocp = self._ocp
+        leaves = [_host_copy(x) for x in jax.tree.leaves(state)]
+        payload = {"state": {f"{i:05d}": x for i, x in enumerate(leaves)}}
+        if arrays:
+            payload["extra"] = {k: np.array(v, copy=True) for k, v in arrays.items()}
+        full_meta = {
+            "format": FORMAT_VERSION,
+            "generation": int(generation),
+            "leaves": _leaf_specs(state),
+            "user": meta or {},
+        }
+        self._manager.save(
+            int(generation),
+            args=ocp.args.Composite(
+                arrays=ocp.args.StandardSave(payload), meta=ocp.args.JsonSave(full_meta)
+            ),
+            force=True,
+        )
+
+    def read_meta(self, generation: int | None = None) -> dict[str, Any]:
+        """The metadata of a checkpoint (the latest by default), without reading its arrays."""
+        generation = self._resolve(generation)
+        ocp = self._ocp
+        restored = self._manager.restore(
+            generation, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
+        )
+        return restored.meta
+
+    def restore(self, target: PyTree, generation: int | None = None) -> Restored:
+        """Restores into the structure of `target` (arrays or `jax.ShapeDtypeStruct`s).
+
+        Raises ValueError, naming the leaves, if the checkpoint's leaves differ in path, shape or
+        dtype from `target`'s, e.g. because the config changes the size of the replay buffer.
+        """
+        generation = self._resolve(generation)
+        meta = self.read_meta(generation)
+        saved, expected = meta["leaves"], _leaf_specs(target)
+        errors = _shape_errors(saved, expected)
+        if errors:
+            shown = "; ".join(errors[:6]) + ("; ..." if len(errors) > 6 else "")
+            raise ValueError(
+                f"checkpoint {self.directory / str(generation)} does not fit this config: {shown}"
+            )
+        ocp = self._ocp
+        restored = self._manager.restore(
+            generation, args=ocp.args.Composite(arrays=ocp.args.StandardRestore())
+        )
+        payload = restored.arrays
+        stored = payload["state"]
+        target_leaves, treedef = jax.tree.flatten(target)
+        leaves = []
+        for i, leaf in enumerate(target_leaves):
+            value = np.asarray(stored[f"{i:05d}"])
+            if _is_key(leaf):
+                impl = leaf.dtype._impl  # the PRNG implementation of the target's key dtype
+                leaves.append(jax.random.wrap_key_data(value, impl=impl))
+            else:
+                leaves.append(jax.device_put(value))
+        extra = {k: np.asarray(v) for k, v in payload.get("extra", {}).items()}
+        state = jax.tree.unflatten(treedef, leaves)
+        return Restored(state=state, arrays=extra, meta=meta["user"], generation=generation)
+
+    def _resolve(self, generation: int | None) -> int:
+        if generation is None:
+            generation = self.latest()
+            if generation is None:
+                raise ValueError(f"no complete checkpoint in {self.directory}")
+        return generation
+
+    def wait(self) -> None:
+        """Blocks until a background save has finished."""
+        self._manager.wait_until_finished()
+
+    def close(self) -> None:
+        self._manager.close()
+
+
+# --- the trained policy -----------------------------------------------------------------------
+
+POLICY_INFO = "policy.json"
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """Writes `data` to `path` so that a reader sees the old file or the new one, never a part."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_policy(
+    directory: str | os.PathLike, params_by_seed: dict[int, PyTree], info: dict
+) -> None:
+    """Writes `seed<k>.msgpack` (flax serialization of the actor's parameters) per seed and
+    `policy.json` (`info`: environment, backend, obs/action sizes, architecture, ...)."""
+    from flax import serialization
+
+    directory = Path(directory)
+    for seed, params in params_by_seed.items():
+        host = jax.tree.map(np.asarray, jax.device_get(params))
+        _atomic_write(directory / f"seed{seed}.msgpack", serialization.msgpack_serialize(host))
+    info = {**info, "seeds": sorted(int(s) for s in params_by_seed)}
+    _atomic_write(directory / POLICY_INFO, (json.dumps(info, indent=2) + "\n").encode())
+
+
+def load_policy(
+    directory: str | os.PathLike,
+    seed: int | None = None,
+    obs_size: int | None = None,
+    action_size: int | None = None,
+) -> tuple[PyTree, dict]:
+    """Reads a policy written by `save_policy`: `(actor params, info)`.
+
+    With `obs_size`/`action_size` (those of the environment it will act in), raises ValueError
+    if the policy was trained for other sizes.
+    """
+    from flax import serialization
+
+    directory = Path(directory)
+    info_path = directory / POLICY_INFO
+    if not info_path.exists():
+        raise ValueError(f"no policy in {directory} ({POLICY_INFO} is missing)")
+    info = json.loads(info_path.read_text())
+    for name, size in (("obs_size", obs_size), ("action_size", action_size)):
+        if size is not None and size != info[name]:
+            raise ValueError(
+                f"the policy in {directory} was trained on env={info['env']!r} with "
+                f"obs_size={info['obs_size']}, action_size={info['action_size']}; this "
+                f"environment has {name}={size}"
+            )
+    seeds = info["seeds"]
+    seed = seeds[0] if seed is None else seed
+    if seed not in seeds:
+        raise ValueError(f"no policy for seed={seed} in {directory}; seeds: {seeds}")
+    params = serialization.msgpack_restore((directory / f"seed{seed}.msgpack").read_bytes())
+    return params, info

@@ -1,0 +1,1 @@
+"""Command-line tools: `python -m experiments.run`, `.evaluate`, `.plot` (see the README)."""

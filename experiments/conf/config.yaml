@@ -1,0 +1,52 @@
+# python -m experiments.run [key=value ...]
+# Every cemrl_jax.Config field is a key too (with Config's default: the authors' reference code),
+# added by experiments/run.py as the `cemrl_config` node; `--cfg job` prints them all.
+defaults:
+  - cemrl_config
+  - env: ant
+  - algo: cem_td3
+  - override hydra/job_logging: cemrl
+  - _self_
+
+# --- runner options (experiments.runner.RunOptions; not part of cemrl_jax.Config) -------------
+seed: 0                   # first seed; seed k uses jax.random.key(k)
+num_seeds: 1              # seeds seed..seed+num_seeds-1, vmapped in one program
+chunk: 1                  # generations per jitted call (a lax.scan); logs/checkpoints in between
+checkpoint_every: 10      # generations between checkpoints (0: only at the end)
+keep_checkpoints: 3       # the last k checkpoints are kept
+async_checkpoint: true    # write checkpoints in a background thread
+progress: true            # progress bar on a terminal, else a status line every 30 s
+tensorboard: true         # TensorBoard event files under <run dir>/tb
+wandb: false              # also log to Weights & Biases (pip install wandb)
+wandb_project: cemrl_jax
+wandb_entity: null
+deterministic: false      # XLA_FLAGS=--xla_gpu_deterministic_ops=true (slower on GPU)
+compile_cache: ~/.cache/cemrl_jax/xla   # JAX's persistent compilation cache (null: off)
+resume: null              # a run directory to continue from its last checkpoint
+
+hydra:
+  run:
+    dir: ${cemrl_run_dir:${resume},runs/${env}/${algo}/${now:%Y-%m-%d_%H-%M-%S}-${cemrl_seeds:${seed},${num_seeds}}}
+  sweep:
+    dir: runs/sweeps/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}-${env}-${algo}-${cemrl_seeds:${seed},${num_seeds}}
+  output_subdir: ${cemrl_output_subdir:${resume}}   # Hydra's record; not rewritten on resume
+  job:
+    name: run
+  help:
+    app_name: experiments.run
+    header: |
+      python -m experiments.run [key=value ...]: train CEM-RL (CEM-TD3 on Brax ant by default).
+        python -m experiments.run env=hopper num_seeds=10     10 seeds vmapped in one program
+        python -m experiments.run -m env=hopper seed=0,1,2    a sweep, one run after another
+        python -m experiments.run resume=<run dir>            continue a stopped run
+    footer: |
+      Every key below can be overridden as key=value. A run writes config.yaml, metrics.csv,
+      tb/, checkpoints/ and policy/ into its directory (runs/<env>/<algo>/<time>-seed<k>).
+    template: |
+      ${hydra.help.header}
+      == Groups (env=<name>, algo=<name>) ==
+      $APP_CONFIG_GROUPS
+      == Keys and their values ==
+      $CONFIG
+      ${hydra.help.footer}

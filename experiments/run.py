@@ -1,0 +1,247 @@
+"""`python -m experiments.run env=ant`: train CEM-RL from the command line (Hydra 1.3).
+
+  python -m experiments.run env=ant                       # CEM-TD3 with the paper's settings
+  python -m experiments.run env=hopper num_seeds=10       # 10 seeds vmapped in one program
+  python -m experiments.run -m env=hopper seed=0,1,2      # a sweep: one run after another
+  python -m experiments.run env=toy total_steps=20000     # any cemrl_jax.Config field: key=value
+  python -m experiments.run resume=<run dir>              # continue where a run stopped
+
+Hydra stays in this module: it composes `conf/config.yaml` (a group per environment and per
+algorithm, the runner options) over every `cemrl_jax.Config` field, and this module turns the
+result into a plain `Config` and `RunOptions` for `experiments.runner`. A misspelt key, a wrong
+type or an unknown environment is reported in one line, before anything compiles (exit status 2).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import difflib
+import io
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+CONF_DIR = Path(__file__).parent / "conf"
+GROUPS = ("env", "algo")
+DETERMINISTIC_FLAG = "--xla_gpu_deterministic_ops=true"
+
+with contextlib.redirect_stdout(io.StringIO()):  # mujoco prints "Failed to import warp" here
+    import cemrl_jax  # noqa: F401
+from cemrl_jax.config import ALGOS, Config  # noqa: E402
+from experiments.runner import (  # noqa: E402
+    EXIT_USAGE,
+    Runner,
+    RunOptions,
+    quiet_libraries,
+    read_run_config,
+)
+
+CONFIG_KEYS = tuple(f.name for f in dataclasses.fields(Config))
+RUNNER_KEYS = tuple(f.name for f in dataclasses.fields(RunOptions))
+KNOWN_KEYS = (*CONFIG_KEYS, *RUNNER_KEYS, "resume")
+
+
+class UsageError(Exception):
+    """A mistake on the command line: reported in one line, exit status 2."""
+
+
+def fail(message: str) -> None:
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(EXIT_USAGE)
+
+
+def group_options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
+
+
+def _did_you_mean(word: str, choices) -> str:
+    close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+# --- checks of the command line, before Hydra ----------------------------------------------------
+
+
+def _parse_overrides(argv: list[str]):
+    """Hydra's own parse of the overrides on the command line, or None if Hydra should judge."""
+    from hydra._internal.utils import get_args_parser
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    try:
+        args, _ = get_args_parser().parse_known_args(argv)
+        if args.help or args.hydra_help or args.shell_completion:
+            return None
+        return OverridesParser.create().parse_overrides(args.overrides)
+    except (SystemExit, Exception):  # noqa: BLE001 - Hydra reports its own syntax errors
+        return None
+
+
+def check_overrides(argv: list[str]) -> None:
+    """Raises UsageError for an unknown key or an environment/algorithm without a preset."""
+    overrides = _parse_overrides(argv) or []
+    for override in overrides:
+        key = override.key_or_group
+        if key == "hydra" or key.startswith("hydra.") or key.startswith("hydra/"):
+            continue
+        if override.is_delete():
+            continue
+        if key in GROUPS:
+            if override.is_sweep_override():
+                values = list(override.sweep_string_iterator())
+            else:
+                values = [override.get_value_element_as_str()]
+            available = group_options(key)
+            for value in values:
+                if value in available:
+                    continue
+                if key == "algo" and value in ALGOS:
+                    raise UsageError(
+                        f"algo={value!r} has no preset in experiments/conf/algo yet; "
+                        f"available: {', '.join(available)}"
+                    )
+                raise UsageError(
+                    f"{key}={value!r} is unknown{_did_you_mean(value, available)}; "
+                    f"choose one of: {', '.join(available)}"
+                )
+        elif key not in KNOWN_KEYS:
+            raise UsageError(
+                f"unknown key {key!r}{_did_you_mean(key, KNOWN_KEYS)}; the keys are the fields "
+                "of cemrl_jax.Config and the runner options (python -m experiments.run --help)"
+            )
+
+
+def deterministic_requested(argv: list[str]) -> bool:
+    """`deterministic=true` on the command line, or in the config of the run being resumed."""
+    overrides = {o.key_or_group: o for o in (_parse_overrides(argv) or [])}
+    if "deterministic" in overrides and not overrides["deterministic"].is_sweep_override():
+        return overrides["deterministic"].value() is True
+    if "resume" in overrides and not overrides["resume"].is_sweep_override():
+        with contextlib.suppress(Exception):
+            saved = read_run_config(str(overrides["resume"].value()))
+            return bool(saved.get("runner", {}).get("deterministic", False))
+    return False
+
+
+def set_deterministic() -> None:
+    """Adds --xla_gpu_deterministic_ops=true to XLA_FLAGS; XLA reads them when JAX starts its
+    backend, so this must run before the first computation."""
+    from jax._src import xla_bridge
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if DETERMINISTIC_FLAG in flags:
+        return
+    if xla_bridge.backends_are_initialized():
+        print(
+            "warning: deterministic=true came after JAX started; it has no effect in this process",
+            file=sys.stderr,
+        )
+        return
+    os.environ["XLA_FLAGS"] = f"{flags} {DETERMINISTIC_FLAG}".strip()
+
+
+# --- from Hydra's config to Config and RunOptions ------------------------------------------------
+
+
+def _coerce_ints(values: dict[str, Any], cls) -> dict[str, Any]:
+    """`total_steps=1e6` reads as a float; take it as the integer it names."""
+    types = {f.name: str(f.type) for f in dataclasses.fields(cls)}
+    out = dict(values)
+    for key, value in values.items():
+        if types.get(key) == "int" and isinstance(value, float) and value.is_integer():
+            out[key] = int(value)
+    return out
+
+
+def build(values: dict[str, Any], explicit: list[str]) -> tuple[Config, RunOptions, str | None]:
+    """Config, RunOptions and the run to resume (or None) from the composed Hydra config.
+
+    With `resume=<run dir>`, the saved config is the base and only the keys given explicitly on
+    this command line (`explicit`) change it.
+    """
+    values = dict(values)
+    resume = values.pop("resume", None)
+    config_values = {k: v for k, v in values.items() if k not in RUNNER_KEYS}
+    runner_values = {k: values[k] for k in RUNNER_KEYS if k in values}
+    if resume is not None:
+        resume = str(resume)
+        saved = read_run_config(resume)
+        changed = [k for k in explicit if k != "resume"]
+        fixed = [k for k in changed if k in (*GROUPS, "seed", "num_seeds")]
+        if fixed:
+            raise ValueError(
+                f"resume= continues the saved run; {', '.join(fixed)} cannot change "
+                "(start a new run instead)"
+            )
+        config_values = {**saved["config"], **{k: values[k] for k in changed if k in CONFIG_KEYS}}
+        runner_values = {**saved["runner"], **{k: values[k] for k in changed if k in RUNNER_KEYS}}
+    config = Config.from_dict(_coerce_ints(config_values, Config))
+    options = RunOptions(**_coerce_ints(runner_values, RunOptions))
+    return config, options, resume
+
+
+def train(cfg) -> None:
+    """Hydra's task: one run in Hydra's output directory (the run directory itself on resume)."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    hydra_cfg = HydraConfig.get()
+    values = OmegaConf.to_container(cfg, resolve=True)
+    explicit = [o.key_or_group for o in (_parse_overrides(list(hydra_cfg.overrides.task)) or [])]
+    quiet_libraries()
+    try:
+        config, options, resume = build(values, explicit)
+        if options.deterministic:
+            set_deterministic()
+        run_dir = Path(resume) if resume is not None else Path(hydra_cfg.runtime.output_dir)
+        runner = Runner(config, options, run_dir, resume=resume is not None)
+    except ValueError as e:
+        fail(str(e))
+    try:
+        status = runner.run()
+    finally:
+        runner.close()
+    if status != 0:
+        sys.exit(status)
+
+
+def _register_hydra() -> None:
+    from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
+
+    defaults = {}
+    for field in dataclasses.fields(Config):
+        value = field.default
+        defaults[field.name] = list(value) if isinstance(value, tuple) else value
+    ConfigStore.instance().store(name="cemrl_config", node=defaults)
+
+    def seeds(seed, num_seeds):
+        return f"seed{seed}" if num_seeds == 1 else f"seed{seed}-{seed + num_seeds - 1}"
+
+    OmegaConf.register_new_resolver("cemrl_seeds", seeds, replace=True)
+    OmegaConf.register_new_resolver(
+        "cemrl_run_dir", lambda resume, default: resume if resume else default, replace=True
+    )
+    OmegaConf.register_new_resolver(
+        "cemrl_output_subdir", lambda resume: None if resume else ".hydra", replace=True
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    import hydra
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        check_overrides(argv)
+    except UsageError as e:
+        fail(str(e))
+    if deterministic_requested(argv):
+        set_deterministic()
+    _register_hydra()
+    sys.argv = [sys.argv[0], *argv]
+    hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")(train)()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,642 @@
+"""The training loop behind `python -m experiments.run`, usable without Hydra.
+
+A thin Python loop drives one jitted call per generation (or per `chunk` generations, a
+`lax.scan`) with the state donated, and in between it logs (metrics.csv, TensorBoard, W&B), shows
+progress, checkpoints the whole state (orbax), stops on a non-finite generation, and turns Ctrl-C
+or SIGTERM into a checkpoint and a clean exit. Seeds are vmapped over a leading axis of the state;
+a seed that has reached `config.total_steps` is frozen (its state is kept as it is) while the
+others finish, so every seed ends at its own crossing generation, as in `make_train`.
+
+`run(config, options, run_dir, resume=...)` returns the process exit status (see EXIT_*).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import importlib.util
+import logging
+import math
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import yaml
+
+import cemrl_jax
+from cemrl_jax.checkpoint import Checkpointer, save_policy
+from cemrl_jax.config import Config
+from cemrl_jax.envs import TOY_ENVS
+from cemrl_jax.logger import MetricsLogger, order_columns
+from cemrl_jax.memory import check_fits
+from cemrl_jax.train import make_trainer
+
+log = logging.getLogger("experiments")
+
+EXIT_OK = 0
+EXIT_USAGE = 2  # a bad option or config: nothing ran
+EXIT_NONFINITE = 3  # a generation produced NaN/inf: stopped, the bad state was not saved
+# Interrupted by a signal: 128 + its number (130 for Ctrl-C, 143 for SIGTERM), after a checkpoint.
+
+CONFIG_FILE = "config.yaml"
+DEFAULT_COMPILE_CACHE = "~/.cache/cemrl_jax/xla"
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a run is driven (not what it computes: that is `cemrl_jax.Config`)."""
+
+    seed: int = 0  # first seed; seeds are seed, seed+1, ..., each key = jax.random.key(seed_i)
+    num_seeds: int = 1  # seeds trained at once, vmapped in one program
+    chunk: int = 1  # generations per jitted call (a lax.scan); logs/checkpoints between calls
+    checkpoint_every: int = 10  # generations between checkpoints (0: only at the end)
+    keep_checkpoints: int = 3  # the last k checkpoints are kept
+    async_checkpoint: bool = True  # write checkpoints in a background thread
+    progress: bool = True  # a progress bar on a terminal, else a status line every 30 s
+    tensorboard: bool = True  # TensorBoard event files under <run dir>/tb
+    wandb: bool = False  # log to Weights & Biases too (needs `pip install wandb`)
+    wandb_project: str = "cemrl_jax"
+    wandb_entity: str | None = None
+    deterministic: bool = False  # --xla_gpu_deterministic_ops=true (set before JAX starts)
+    compile_cache: str | None = DEFAULT_COMPILE_CACHE  # JAX's persistent compilation cache
+
+    def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            kind = str(field.type).split(" |")[0]
+            expected = {"int": int, "bool": bool, "str": str}[kind]
+            if value is None and "None" in str(field.type):
+                continue
+            if not isinstance(value, expected) or (expected is int and isinstance(value, bool)):
+                raise ValueError(
+                    f"{field.name}={value!r} must be of type {kind}, got {type(value).__name__}"
+                )
+        for name in ("num_seeds", "chunk", "keep_checkpoints"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if self.seed < 0:
+            raise ValueError(f"seed={self.seed} must be >= 0")
+        if self.checkpoint_every < 0:
+            raise ValueError(f"checkpoint_every={self.checkpoint_every} must be >= 0")
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(range(self.seed, self.seed + self.num_seeds))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def config_to_yaml_dict(config: Config) -> dict[str, Any]:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in config.to_dict().items()}
+
+
+def write_run_config(run_dir: Path, config: Config, options: RunOptions) -> None:
+    """`<run dir>/config.yaml`: the resolved Config and runner options (read by resume, plot,
+    evaluate)."""
+    text = yaml.safe_dump(
+        {"config": config_to_yaml_dict(config), "runner": options.to_dict()}, sort_keys=False
+    )
+    tmp = run_dir / f".{CONFIG_FILE}.tmp"
+    tmp.write_text(text)
+    os.replace(tmp, run_dir / CONFIG_FILE)
+
+
+def read_run_config(run_dir: str | os.PathLike) -> dict[str, Any]:
+    """`{"config": {...}, "runner": {...}}` of a run directory; ValueError if there is none."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.is_file():
+        raise ValueError(f"{run_dir} is not a run directory ({CONFIG_FILE} is missing)")
+    return yaml.safe_load(path.read_text())
+
+
+# --- the jitted unit ----------------------------------------------------------------------------
+
+
+def make_driver(options: RunOptions, trainer):
+    """`(state, budget) -> (state, metrics, progress)` over a leading seed axis, `chunk`
+    generations per call, the state donated.
+
+    budget: [] int32, config.total_steps, an argument rather than a constant so that resuming
+    with a larger budget reuses the compiled program. metrics: every leaf `[num_seeds, chunk]`,
+    with `active` (a real generation: the seed had not reached the budget before it); progress:
+    `total_steps` and `generation` after the call, `[num_seeds]`.
+    """
+    guard = options.num_seeds > 1 or options.chunk > 1
+
+    def one_generation(state, budget):
+        active = state.total_steps < budget
+        if not guard:  # the loop never calls past the budget, so nothing to freeze
+            new_state, metrics = trainer.step(state)
+        else:
+            shapes = jax.eval_shape(trainer.step, state)[1]
+            zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+            new_state, metrics = jax.lax.cond(
+                active, trainer.step, lambda s: (s, zeros), state
+            )  # a finished seed keeps its state
+        return new_state, {**metrics, "active": active}
+
+    def drive(state, budget):
+        if options.chunk == 1:
+            state, metrics = one_generation(state, budget)
+            metrics = jax.tree.map(lambda x: x[None], metrics)
+        else:
+            state, metrics = jax.lax.scan(
+                lambda s, _: one_generation(s, budget), state, length=options.chunk
+            )  # every leaf [chunk]
+        progress = {"total_steps": state.total_steps, "generation": state.generation}
+        return state, metrics, progress
+
+    return jax.jit(jax.vmap(drive, in_axes=(0, None)), donate_argnums=0)
+
+
+# --- signals, progress --------------------------------------------------------------------------
+
+
+class StopRequest:
+    """Turns the first SIGINT/SIGTERM into a request to stop after the current generation; a
+    second one of the same kind acts as usual (Ctrl-C raises KeyboardInterrupt)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for signum in self.SIGNALS:
+                self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        return False
+
+    def _handle(self, signum, frame):
+        self.signum = signum
+        signal.signal(signum, self._previous.get(signum, signal.SIG_DFL))
+        name = signal.Signals(signum).name
+        log.warning(
+            f"{name}: stopping after this generation and saving a checkpoint "
+            f"(send {name} again to stop at once, without saving)"
+        )
+
+
+def _fmt_duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    seconds = int(seconds)
+    h, rest = divmod(seconds, 3600)
+    m, s = divmod(rest, 60)
+    return f"{h}h{m:02d}m" if h else (f"{m}m{s:02d}s" if m else f"{s}s")
+
+
+class Progress:
+    """tqdm bar on a terminal; elsewhere a status line at most every `every_s` seconds.
+
+    Steps are counted env steps of the slowest seed (the run ends when it reaches the budget);
+    with several seeds the throughput of all of them together is shown as well.
+    """
+
+    def __init__(self, total: int, steps, enabled: bool, every_s: float = 30.0):
+        """`steps`: [num_seeds] counted steps so far."""
+        self.total, self.enabled, self.every_s = total, enabled, every_s
+        self.num_seeds = len(steps)
+        initial = int(min(steps))
+        self._bar = None
+        self._start, self._start_steps, self._start_all = time.monotonic(), initial, sum(steps)
+        self._last_line, self._last_generation = -math.inf, None
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            size = shutil.get_terminal_size((0, 0))
+            known = size.columns > 0 and size.lines > 0  # some ptys report no size: tqdm hides
+            self._bar = tqdm(
+                total=total,
+                initial=initial,
+                unit="step",
+                unit_scale=True,
+                smoothing=0.05,
+                dynamic_ncols=known,
+                ncols=None if known else 100,
+                nrows=None if known else 20,
+                desc="training",
+            )
+
+    def redirect_logging(self):
+        if self._bar is None:
+            return contextlib.nullcontext()
+        from tqdm.contrib.logging import logging_redirect_tqdm
+
+        return logging_redirect_tqdm()
+
+    def update(self, steps, generation: int, ret: float, force=False):
+        """`steps`: [num_seeds] counted steps; `ret`: the latest mean-actor return."""
+        now = time.monotonic()
+        steps, all_steps = int(min(steps)), int(sum(steps))
+        all_rate = (all_steps - self._start_all) / max(now - self._start, 1e-9)
+        seeds = f" | {self.num_seeds} seeds: {all_rate:,.0f} steps/s" if self.num_seeds > 1 else ""
+        if self._bar is not None:
+            self._bar.update(max(0, min(steps, self.total) - self._bar.n))
+            self._bar.set_postfix_str(f"gen {generation} | return {ret:.4g}{seeds}")
+            return
+        if not self.enabled or (not force and now - self._last_line < self.every_s):
+            return
+        if force and generation == self._last_generation:
+            return  # the last line said it already
+        self._last_line, self._last_generation = now, generation
+        rate = (steps - self._start_steps) / max(now - self._start, 1e-9)
+        eta = (self.total - steps) / rate if rate > 0 else math.inf
+        log.info(
+            f"gen {generation} | {steps:,}/{self.total:,} steps ({100 * steps / self.total:.1f}%)"
+            f" | {rate:,.0f} steps/s{seeds} | return {ret:.4g} | "
+            f"ETA {_fmt_duration(max(eta, 0))}"
+        )
+
+    def close(self):
+        if self._bar is not None:
+            self._bar.close()
+
+
+# --- the run -------------------------------------------------------------------------------------
+
+
+def quiet_libraries() -> None:
+    """Orbax and MJX (through absl) and JAX log their every step at INFO: keep warnings only;
+    and drop Brax's notice that its own pipelines are unmaintained (we default to MJX)."""
+    import warnings
+
+    from absl import logging as absl_logging
+
+    absl_logging.set_verbosity(absl_logging.WARNING)
+    for name in ("absl", "jax", "orbax"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message="Brax System, piplines and environments")
+
+
+def _policy_params(state) -> Any | None:
+    """The actor to deploy: the CEM mean for CEM-RL; `policy_params` for other trainers."""
+    cem = getattr(state, "cem", None)
+    if cem is not None:
+        return cem.mean
+    return getattr(state, "policy_params", None)
+
+
+def _describe_nonfinite(mask: int) -> list[str]:
+    try:
+        from cemrl_jax.guards import describe
+    except ImportError:
+        return [f"bitmask {mask:#x}"]
+    return list(describe(mask)) or [f"bitmask {mask:#x}"]
+
+
+def _config_changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    def norm(v):
+        return list(v) if isinstance(v, tuple | list) else v
+
+    return [
+        f"{k} {norm(old[k])!r} -> {norm(v)!r}"
+        for k, v in new.items()
+        if k in old and norm(old[k]) != norm(v)
+    ]
+
+
+def run(
+    config: Config, options: RunOptions, run_dir: str | os.PathLike, resume: bool = False
+) -> int:
+    """Trains `config` under `options`, writing everything into `run_dir`; returns the exit status.
+
+    Raises ValueError before anything compiles for a run that cannot start: a config that does not
+    fit the device, a run directory that already holds a run, or (resume) a checkpoint that does
+    not fit the config.
+    """
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(message)s")
+    quiet_libraries()
+    runner = Runner(config, options, Path(run_dir), resume)
+    try:
+        return runner.run()
+    finally:
+        runner.close()
+
+
+class Runner:
+    """One run: the checks and the restore happen in `__init__`, compiling and training in `run`."""
+
+    def __init__(self, config: Config, options: RunOptions, run_dir: Path, resume: bool):
+        self.config, self.options, self.run_dir, self.resume = config, options, run_dir, resume
+        self.seeds = options.seeds
+        if options.compile_cache:
+            cache = os.path.expanduser(options.compile_cache)
+            jax.config.update("jax_compilation_cache_dir", cache)
+        if options.wandb and importlib.util.find_spec("wandb") is None:
+            raise ValueError("wandb=true needs the wandb package: pip install wandb")
+        if config.total_steps >= 2**31:
+            raise ValueError(f"total_steps={config.total_steps} must be < 2**31 (int32 counters)")
+        self.trainer = make_trainer(config)  # builds the environment; checks one seed fits
+        self.env = self.trainer.env
+        self.need = check_fits(
+            config, self.env.observation_size, self.env.action_size, options.num_seeds
+        )
+        self._announce()
+        self.keys = jax.vmap(jax.random.key)(jnp.asarray(self.seeds, dtype=jnp.uint32))
+        self.init = jax.jit(jax.vmap(self.trainer.init))
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.checkpointer = Checkpointer(
+            run_dir / "checkpoints", options.keep_checkpoints, options.async_checkpoint
+        )
+        self.logger: MetricsLogger | None = None
+        self.history: list[dict[str, Any]] = []  # every row logged so far (checkpointed with it)
+        self.columns: list[str] = []
+        self.generation = 0  # generations run by the loop (the slowest seed may have fewer)
+        self.total_steps = np.zeros(len(self.seeds), np.int64)  # [num_seeds] counted steps
+        self.returns = {seed: math.nan for seed in self.seeds}  # the latest mean-actor returns
+        self.wall_before = 0.0  # wall-clock of earlier sessions of a resumed run
+        self.started = time.monotonic()
+        self.last_checkpoint: int | None = None
+        self.state = None
+        try:
+            latest = self.checkpointer.latest()
+            if resume:
+                self._restore(latest)
+            elif latest is not None:
+                raise ValueError(
+                    f"{run_dir} already holds a run; continue it with resume={run_dir}, "
+                    "or choose another directory"
+                )
+        except BaseException:
+            self.checkpointer.close()
+            raise
+
+    # --- setup ---------------------------------------------------------------------------------
+
+    def _restore(self, latest: int | None) -> None:
+        if latest is None:
+            raise ValueError(
+                f"resume={self.run_dir}: no complete checkpoint in {self.checkpointer.directory}"
+            )
+        saved = self.checkpointer.read_meta(latest)["user"]
+        changes = _config_changes(saved["config"], self.config.to_dict())
+        if saved["seeds"] != self.seeds:
+            raise ValueError(
+                f"cannot resume: the run trains seeds {saved['seeds']}, not {self.seeds}"
+            )
+        abstract = jax.eval_shape(self.init, self.keys)
+        try:
+            restored = self.checkpointer.restore(abstract, latest)
+        except ValueError as e:
+            hint = f" (changed: {', '.join(changes)})" if changes else ""
+            raise ValueError(f"cannot resume with this config{hint}: {e}") from None
+        self.state = restored.state
+        self.columns = list(saved["columns"])
+        arrays = restored.arrays
+        num_rows = len(arrays[self.columns[0]]) if self.columns else 0
+        self.history = [{c: arrays[c][i] for c in self.columns} for i in range(num_rows)]
+        for row in self.history:
+            self.returns[int(row["seed"])] = float(row["eval_return"])
+        self.generation = self.last_checkpoint = restored.generation
+        self.total_steps = np.asarray(saved["total_steps"], np.int64)
+        self.wall_before = float(saved["wall_time"])
+        log.info(
+            f"resuming {self.run_dir} at generation {restored.generation} "
+            f"({int(self.total_steps.min()):,} steps)"
+            + (f"; changed: {', '.join(changes)}" if changes else "")
+        )
+
+    def _announce(self) -> None:
+        config, env, seeds = self.config, self.env, self.seeds
+        device = jax.devices()[0]
+        if device.platform != "gpu" and config.env not in TOY_ENVS:
+            log.warning(
+                f"warning: no GPU found, training on {device.platform} ({device.device_kind}); "
+                "this will be slow (the README shows a short run)"
+            )
+        seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}..{seeds[-1]}"
+        log.info(
+            f"{config.algo} on {config.env} ({env.backend}, obs {env.observation_size}, action "
+            f"{env.action_size}) | {seed_text} | {config.total_steps:,} steps | "
+            f"{device.device_kind} | ~{self.need / 2**30:.2f} GiB | {self.run_dir}"
+        )
+
+    def _compile(self):
+        start = time.monotonic()
+        if self.state is None:
+            self.state = self.init(self.keys)
+        init_time = time.monotonic() - start
+        driver = make_driver(self.options, self.trainer)
+        self.budget = jnp.asarray(self.config.total_steps, jnp.int32)
+        step = driver.lower(self.state, self.budget).compile()
+        step_time = time.monotonic() - start - init_time
+        chunk = self.options.chunk
+        parts = ([f"init {init_time:.1f} s"] if not self.resume else []) + [
+            f"{chunk} generation{'s' if chunk > 1 else ''} {step_time:.1f} s"
+        ]
+        log.info(f"compiled in {init_time + step_time:.1f} s ({', '.join(parts)})")
+        return step
+
+    # --- the loop ------------------------------------------------------------------------------
+
+    @property
+    def wall_time(self) -> float:
+        return self.wall_before + time.monotonic() - self.started
+
+    @property
+    def done(self) -> bool:
+        return bool((self.total_steps >= self.config.total_steps).all())
+
+    def run(self) -> int:
+        write_run_config(self.run_dir, self.config, self.options)
+        if self.done:  # a resumed run that had finished: nothing to compile
+            self._save_policy()
+            log.info(
+                f"{self.run_dir} is complete ({int(self.total_steps.min()):,} steps); "
+                "pass total_steps=<more> to train further"
+            )
+            return EXIT_OK
+        step = self._compile()
+        if not self.columns:  # a fresh run: the metrics' names, from the compiled outputs
+            names = list(step.out_info[1]) if hasattr(step, "out_info") else []
+            names = [n for n in names if n != "active"]
+            self.columns = order_columns(["seed", "wall_time", *names]) if names else []
+        if self.columns:
+            self.logger = self._make_logger()
+        self.started = time.monotonic()
+        progress = Progress(
+            self.config.total_steps, self.total_steps.tolist(), self.options.progress
+        )
+        try:
+            with StopRequest() as stop, progress.redirect_logging():
+                status = self._loop(step, stop, progress)
+        finally:
+            progress.close()
+        return status
+
+    def _loop(self, step, stop: StopRequest, progress: Progress) -> int:
+        while not self.done and stop.signum is None:
+            self.state, metrics, prog = step(self.state, self.budget)
+            metrics, prog = jax.device_get((metrics, prog))
+            rows = self._rows(metrics)
+            if self.logger is None:
+                self.columns = order_columns(list(rows[0]))
+                self.logger = self._make_logger()
+            self.logger.log(rows)
+            self.total_steps = prog["total_steps"].astype(np.int64)
+            self.generation = int(prog["generation"].max())
+            bad = next((r for r in rows if int(r.get("nonfinite", 0)) != 0), None)
+            if bad is not None:
+                self._report_nonfinite(bad)
+                return EXIT_NONFINITE
+            self.history.extend(rows)
+            for row in rows:
+                self.returns[row["seed"]] = float(row["eval_return"])
+            progress.update(self.total_steps.tolist(), self.generation, self.mean_return)
+            every = self.options.checkpoint_every  # at multiples of it, also after a resume
+            if (
+                every
+                and not self.done
+                and self.generation // every > (self.last_checkpoint or 0) // every
+            ):
+                self.checkpoint()
+
+        if self.last_checkpoint != self.generation or not self.history:
+            self.checkpoint()
+        else:  # a resumed run that was already complete: make sure its policy is there
+            self._save_policy()
+        self.checkpointer.wait()
+        if stop.signum is not None:
+            log.warning(
+                f"stopped at generation {self.generation} ({int(self.total_steps.min()):,} steps)"
+                f"; checkpoint saved. Continue with: python -m experiments.run "
+                f"resume={self.run_dir}"
+            )
+            return 128 + stop.signum
+        progress.update(self.total_steps.tolist(), self.generation, self.mean_return, force=True)
+        final = np.array([self.returns[s] for s in self.seeds])
+        spread = f" ± {final.std():.4g} over {len(final)} seeds" if len(final) > 1 else ""
+        log.info(
+            f"done: {int(self.total_steps.min()):,} steps, {self.generation} generations in "
+            f"{_fmt_duration(self.wall_time)}; mean-actor return {final.mean():.4g}{spread}. "
+            f"Evaluate with: python -m experiments.evaluate {self.run_dir}"
+        )
+        return EXIT_OK
+
+    @property
+    def mean_return(self) -> float:
+        values = [v for v in self.returns.values() if not math.isnan(v)]
+        return float(np.mean(values)) if values else math.nan
+
+    def _rows(self, metrics: dict[str, np.ndarray]) -> list[dict[str, Any]]:
+        """One row per generation and active seed, generation-major."""
+        wall = round(self.wall_time, 3)
+        rows = []
+        for j in range(self.options.chunk):
+            for i, seed in enumerate(self.seeds):
+                if metrics["active"][i, j]:
+                    row = {"seed": seed, "wall_time": wall}
+                    row.update({k: v[i, j] for k, v in metrics.items() if k != "active"})
+                    rows.append(row)
+        return rows
+
+    def _report_nonfinite(self, bad: dict[str, Any]) -> None:
+        where = f"generation {int(bad['generation'])}"
+        if len(self.seeds) > 1:
+            where += f" (seed {bad['seed']})"
+        if self.last_checkpoint is not None:
+            kept = (
+                f"the last good checkpoint is generation {self.last_checkpoint} "
+                f"in {self.checkpointer.directory}"
+            )
+        else:
+            kept = "no checkpoint was written before it"
+        quantities = ", ".join(_describe_nonfinite(int(bad["nonfinite"])))
+        log.error(
+            f"error: non-finite values at {where}: {quantities}. "
+            f"Stopped without saving this state; {kept}"
+        )
+
+    def _make_logger(self) -> MetricsLogger:
+        wandb = None
+        if self.options.wandb:
+            wandb = {
+                "project": self.options.wandb_project,
+                "entity": self.options.wandb_entity,
+                "name": f"{self.run_dir.parent.name}/{self.run_dir.name}",
+                "config": {**self.config.to_dict(), **self.options.to_dict()},
+            }
+        return MetricsLogger(
+            self.run_dir,
+            self.seeds,
+            self.columns,
+            history=self.history,
+            tensorboard=self.options.tensorboard,
+            wandb=wandb,
+        )
+
+    # --- what a run leaves behind --------------------------------------------------------------
+
+    def checkpoint(self) -> None:
+        """The whole state, the rows so far and the policy (the host copy happens now)."""
+        arrays = {}
+        for col in self.columns:
+            values = [row[col] for row in self.history]
+            arrays[col] = np.asarray(values, np.float64 if col == "wall_time" else None)
+        meta = {
+            "config": self.config.to_dict(),
+            "options": self.options.to_dict(),
+            "seeds": self.seeds,
+            "columns": self.columns,
+            "wall_time": self.wall_time,
+            "total_steps": [int(x) for x in self.total_steps],
+            "cemrl_jax": cemrl_jax.__version__,
+        }
+        self.checkpointer.save(self.generation, self.state, arrays, meta)
+        self.last_checkpoint = self.generation
+        self._save_policy()
+        if self.logger is not None:
+            self.logger.flush()
+
+    def _save_policy(self) -> None:
+        params = _policy_params(self.state)
+        if params is None:
+            log.warning(f"warning: algo={self.config.algo} exposes no policy; none saved")
+            return
+        config, env, actor = self.config, self.env, self.trainer.actor
+        info = {
+            "env": config.env,
+            "backend": config.backend,
+            "episode_length": config.episode_length,
+            "obs_size": int(env.observation_size),
+            "action_size": int(env.action_size),
+            "actor": {
+                "hidden": list(actor.hidden),
+                "activation": actor.activation,
+                "layer_norm": bool(actor.layer_norm),
+                "max_action": float(actor.max_action),
+            },
+            "algo": config.algo,
+            "generation": self.generation,
+            "total_steps": [int(x) for x in self.total_steps],
+            "final": self.done,
+            "mean_actor_return": [
+                None if math.isnan(r) else r for r in map(self.returns.get, self.seeds)
+            ],
+        }
+        host = jax.device_get(params)
+        by_seed = {s: jax.tree.map(lambda x, i=i: x[i], host) for i, s in enumerate(self.seeds)}
+        save_policy(self.run_dir / "policy", by_seed, info)
+
+    def close(self) -> None:
+        self.checkpointer.close()
+        if self.logger is not None:
+            self.logger.close()

@@ -1,0 +1,170 @@
+"""Shared fixtures: tiny configurations on the pure-JAX toy environments.
+
+XLA's CPU backend spends most of a test's time compiling. Unless XLA_FLAGS already chooses an
+optimisation level, the suite compiles with `--xla_backend_optimization_level=1`, about twice as
+fast to compile as the default and still quick to run; every comparison a test makes is between
+computations compiled under the same flags.
+
+Two test-only toy environments are registered next to `toy`, `toy_terminating` and `toy_nan`:
+`toy_first_step` (every episode ends at its first step) and `toy_edge` (about 30% of episodes end
+at their first step, none lasts more than EDGE_MAX_STEPS steps).
+"""
+
+from __future__ import annotations
+
+import os
+
+_OPT_FLAG = "--xla_backend_optimization_level"
+if _OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):  # must precede the first JAX computation
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_OPT_FLAG}=1".strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from hypothesis import HealthCheck, settings  # noqa: E402
+
+from cemrl_jax import Config, make_trainer  # noqa: E402
+from cemrl_jax.envs import TOY_ENVS, PointEnv  # noqa: E402
+from cemrl_jax.replay import Transition  # noqa: E402
+
+settings.register_profile(
+    "cemrl",
+    deadline=None,  # the first example of a test compiles
+    max_examples=40,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "cemrl"))
+
+TINY = dict(
+    env="toy",
+    episode_length=10,
+    total_steps=1_000,
+    start_steps=100,
+    actor_hidden=(16,),
+    critic_hidden=(32, 32),
+    batch_size=16,
+    buffer_size=1_000,
+    num_eval_episodes=2,
+)
+
+
+def tiny_config(**overrides) -> Config:
+    """A reference-shaped (pop 10, 5 learners, 5 elites) but tiny Config on the `toy` env."""
+    return Config(**{**TINY, **overrides})
+
+
+@pytest.fixture(scope="session")
+def make_config():
+    """The `tiny_config` helper, as a fixture."""
+    return tiny_config
+
+
+# --- test-only toy environments -------------------------------------------------------------------
+
+EDGE_FIRST_STEP_X = 0.4  # an episode that starts with x[0] > this ends at its first step
+EDGE_MAX_STEPS = 6  # ... and none lasts longer (a true termination, done=1)
+EDGE_RADIUS = 1.2  # ... nor leaves this radius
+
+
+class EdgeEnv(PointEnv):
+    """`toy_terminating` whose episodes often end at the first step and never last long."""
+
+    def __init__(self):
+        super().__init__(terminate_radius=EDGE_RADIUS)
+
+    def step(self, state, action):
+        new = super().step(state, action)
+        first = (state.info["t"] == 0) & (state.obs[0] > EDGE_FIRST_STEP_X)
+        done = (new.done > 0) | first | (new.info["t"] >= EDGE_MAX_STEPS)
+        return new.replace(done=done.astype(jnp.float32))
+
+
+def edge_done_rule(obs0: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+    """The done flags EdgeEnv gives one episode's rows, from its first obs and its next_obs."""
+    t = np.arange(1, len(next_obs) + 1)
+    first = (t == 1) & (obs0[0] > EDGE_FIRST_STEP_X)
+    far = np.linalg.norm(next_obs, axis=-1) > EDGE_RADIUS
+    return (first | far | (t >= EDGE_MAX_STEPS)).astype(np.float32)
+
+
+TOY_ENVS.setdefault("toy_first_step", lambda: PointEnv(terminate_radius=0.0))
+TOY_ENVS.setdefault("toy_edge", EdgeEnv)
+
+# Episodes of varying length that all end early, and a buffer size no length pattern divides.
+EDGE_CONFIG = tiny_config(env="toy_edge", total_steps=613, start_steps=150, buffer_size=97)
+
+
+@pytest.fixture(scope="session")
+def edge_trainer():
+    """(trainer, jitted init, jitted step, traces) for EDGE_CONFIG; `traces` counts tracings."""
+    trainer = make_trainer(EDGE_CONFIG)
+    traces = []
+
+    def step(state):
+        traces.append(1)  # runs only while tracing
+        return trainer.step(state)
+
+    return trainer, jax.jit(trainer.init), jax.jit(step), traces
+
+
+# --- independent checks of what a generation stored ----------------------------------------------
+
+
+def point_env_step(obs: np.ndarray, action: np.ndarray):
+    """NumPy `PointEnv.step` dynamics: (next_obs, reward) of a batch of rows."""
+    next_obs = np.clip(obs + 0.1 * np.clip(action, -1.0, 1.0), -2.0, 2.0)
+    return next_obs, 1.0 - np.linalg.norm(next_obs, axis=-1)
+
+
+def buffer_rows(buffer, start: int, count: int) -> dict[str, np.ndarray]:
+    """`count` rows of the circular buffer from slot `start` on (wrapping), as NumPy."""
+    capacity = buffer.data.reward.shape[0]
+    assert count <= capacity
+    idx = (start + np.arange(count)) % capacity
+    return {k: np.asarray(getattr(buffer.data, k))[idx] for k in Transition.__dataclass_fields__}
+
+
+def split_episodes(rows: dict[str, np.ndarray], episode_length: int) -> list[slice]:
+    """Cuts one generation's stored rows (individual after individual) into episodes.
+
+    An episode ends at its first done=1 row or after `episode_length` rows; within an episode each
+    row's next_obs is the next row's obs.
+    """
+    episodes, start, num = [], 0, len(rows["reward"])
+    while start < num:
+        end = start + 1
+        while end - start < episode_length and rows["done"][end - 1] == 0 and end < num:
+            end += 1
+        assert rows["done"][end - 1] == 1 or end - start == episode_length, "a cut episode"
+        np.testing.assert_array_equal(
+            rows["next_obs"][start : end - 1], rows["obs"][start + 1 : end]
+        )
+        episodes.append(slice(start, end))
+        start = end
+    return episodes
+
+
+def check_generation(config, metrics, rows, done_rule) -> list[slice]:
+    """Asserts that `rows` are exactly the population's episodes that `metrics` describe.
+
+    `done_rule(obs0, next_obs)` gives the done flags of one episode's rows.
+    """
+    episodes = split_episodes(rows, config.episode_length)
+    assert len(episodes) == config.pop_size  # one episode per individual, none lost
+    next_obs, reward = point_env_step(rows["obs"], rows["action"])
+    np.testing.assert_allclose(rows["next_obs"], next_obs, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(rows["reward"], reward, rtol=1e-5, atol=1e-5)
+    for e in episodes:  # true terminations, exactly where the env ends an episode
+        np.testing.assert_array_equal(
+            rows["done"][e], done_rule(rows["obs"][e][0], rows["next_obs"][e])
+        )
+    returns = np.array([rows["reward"][e].sum() for e in episodes])
+    num_learners = config.num_learners if config.uses_critic else 0
+    close = dict(rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(float(metrics["fitness_mean"]), returns.mean(), **close)
+    np.testing.assert_allclose(float(metrics["fitness_max"]), returns.max(), **close)
+    if num_learners:
+        learners = returns[:num_learners].mean()
+        np.testing.assert_allclose(float(metrics["fitness_learners"]), learners, **close)
+    return episodes

@@ -1,0 +1,235 @@
+"""`python -m experiments.run / .evaluate / .plot` on the toy environments.
+
+One training subprocess (the program test_resume.py trains too, so the shared compilation cache
+serves whichever comes second) and one for a bad value; everything else runs in-process.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
+import pytest
+import yaml
+
+from cemrl_jax import Config
+
+# Keep in step with test_resume.py: same program, one compilation for the session.
+TINY_ARGS = [
+    "env=toy_terminating",
+    "episode_length=20",
+    "actor_hidden=[16]",
+    "critic_hidden=[32,32]",
+    "pop_size=4",
+    "num_learners=2",
+    "num_elites=2",
+    "batch_size=16",
+    "buffer_size=2000",
+    "start_steps=40",
+    "num_eval_episodes=2",
+    "num_seeds=2",
+    "total_steps=3000",
+    "checkpoint_every=5",
+]
+TOTAL_STEPS = 3000
+
+
+def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.run", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """(run dir, finished process) of one CLI run."""
+    run_dir = tmp_path_factory.mktemp("cli") / "run"
+    cache = tmp_path_factory.getbasetemp() / "cemrl_xla_cache"
+    result = run_cli(
+        *TINY_ARGS, f"compile_cache={cache}", f"hydra.run.dir={run_dir}", cwd=run_dir.parent
+    )
+    assert result.returncode == 0, result.stderr
+    return run_dir, result
+
+
+def test_a_run_leaves_its_config_metrics_checkpoints_policy_and_logs(run):
+    run_dir, result = run
+    assert "Traceback" not in result.stderr
+    assert "compiled in" in result.stderr and "done:" in result.stderr
+
+    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    config = Config.from_dict(saved["config"])
+    assert (config.env, config.algo, config.actor_hidden) == ("toy_terminating", "cem_td3", (16,))
+    assert saved["runner"]["num_seeds"] == 2
+
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert list(rows[0])[:6] == [
+        "seed",
+        "generation",
+        "env_steps",
+        "eval_env_steps",
+        "wall_time",
+        "eval_return",
+    ]
+    for column in ("fitness_mean", "fitness_max", "critic_loss", "actor_loss", "var_mean", "damp"):
+        assert column in rows[0]
+    for seed in ("0", "1"):
+        mine = [r for r in rows if r["seed"] == seed]
+        steps = [int(r["env_steps"]) for r in mine]
+        assert [int(r["generation"]) for r in mine] == list(range(1, len(mine) + 1))
+        assert steps == sorted(steps) and steps[-1] >= TOTAL_STEPS > steps[-2]  # own crossing
+
+    from cemrl_jax.checkpoint import Checkpointer
+
+    ck = Checkpointer(run_dir / "checkpoints")
+    generations = ck.all()
+    ck.close()
+    last = max(int(r["generation"]) for r in rows)
+    assert generations[-1] == last and len(generations) <= 3  # keep_checkpoints=3
+    info = json.loads((run_dir / "policy" / "policy.json").read_text())
+    assert info["final"] and info["seeds"] == [0, 1] and info["obs_size"] == 2
+    assert (run_dir / "policy" / "seed1.msgpack").is_file()
+    assert list((run_dir / "tb" / "seed0").glob("events.out.tfevents.*"))
+    assert (run_dir / ".hydra" / "overrides.yaml").is_file() and (run_dir / "run.log").is_file()
+
+
+def test_evaluate_prints_returns_and_writes_a_replay(run, tmp_path, capsys):
+    from experiments import evaluate
+
+    run_dir, _ = run
+    evaluate.main([str(run_dir), "--episodes", "3", "--seed", "1", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert "episode 2: return" in out and "seed 1" in out
+    assert (tmp_path / "replay.png").stat().st_size > 0
+    assert len(json.loads((tmp_path / "returns.json").read_text())["returns"]) == 3
+
+
+def test_evaluate_rejects_an_environment_of_other_sizes(run, tmp_path, capsys):
+    """A policy for 3 observations (its policy.json says so) cannot act in the 2-d toy task."""
+    from experiments import evaluate
+
+    run_dir, _ = run
+    shutil.copytree(run_dir / "policy", tmp_path / "policy")
+    info = json.loads((tmp_path / "policy" / "policy.json").read_text())
+    (tmp_path / "policy" / "policy.json").write_text(json.dumps({**info, "obs_size": 3}))
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate.main([str(tmp_path), "--env", "toy", "--no-replay"])
+    assert exit_info.value.code == 2
+    assert "obs_size=3, action_size=2; this environment has obs_size=2" in capsys.readouterr().err
+
+
+def test_plot_draws_one_png_per_environment(run, tmp_path, capsys):
+    from experiments import plot
+
+    run_dir, _ = run
+    plot.main([str(run_dir.parent), "--out", str(tmp_path)])
+    assert (tmp_path / "toy_terminating.png").stat().st_size > 0
+    assert "1 curve(s), 2 seed(s)" in capsys.readouterr().out
+
+
+def test_a_wrong_type_fails_in_one_line_without_traceback(tmp_path):
+    result = run_cli("env=toy", "pop_size=abc", f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines()[-1] == (
+        "error: pop_size='abc' must be of type int, got str"
+    )
+    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) <= 2
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["total_step=100"], "error: unknown key 'total_step' (did you mean 'total_steps'?)"),
+        (["env=antt"], "error: env='antt' is unknown (did you mean 'ant'?); choose one of: ant,"),
+        (["algo=td3"], "error: algo='td3' has no preset in experiments/conf/algo yet"),
+        (["-m", "env=toy,hoper"], "error: env='hoper' is unknown (did you mean 'hopper'?)"),
+    ],
+)
+def test_a_bad_key_or_preset_fails_in_one_line(args, message, capsys):
+    from experiments import run as cli
+
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(args)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(message) and err.count("\n") == 1
+
+
+def test_every_config_field_and_runner_option_is_a_key():
+    import dataclasses
+
+    from experiments.run import CONF_DIR, KNOWN_KEYS
+    from experiments.runner import RunOptions
+
+    runner_yaml = yaml.safe_load((CONF_DIR / "config.yaml").read_text())
+    for field in dataclasses.fields(RunOptions):  # config.yaml documents the runner's defaults
+        assert runner_yaml[field.name] == field.default
+    assert {f.name for f in dataclasses.fields(Config)} <= set(KNOWN_KEYS)
+
+
+def test_build_reads_floats_as_integers_and_resume_keeps_the_saved_config(tmp_path):
+    from experiments.run import build, deterministic_requested
+    from experiments.runner import RunOptions, write_run_config
+
+    config, options, resume = build({"env": "toy", "total_steps": 2e4, "num_seeds": 3}, [])
+    assert config.total_steps == 20_000 and options.num_seeds == 3 and resume is None
+    saved = Config(env="toy", total_steps=500, actor_hidden=(8,))
+    write_run_config(tmp_path, saved, RunOptions(deterministic=True))
+    values = {"env": "ant", "total_steps": 900, "actor_hidden": [400, 300], "resume": str(tmp_path)}
+    config, options, _ = build(values, ["resume", "total_steps"])
+    assert (config.env, config.total_steps, config.actor_hidden) == ("toy", 900, (8,))
+    assert options.deterministic and deterministic_requested([f"resume={tmp_path}"])
+    assert deterministic_requested(["deterministic=true"]) and not deterministic_requested([])
+
+
+def test_a_nonfinite_generation_stops_without_saving_it(tmp_path, monkeypatch, caplog):
+    """NaN from generation 5 on: exit 3, the message names it, checkpoints stop at 4."""
+    from cemrl_jax import guards
+    from experiments import runner
+
+    real_make_trainer = runner.make_trainer
+    bit = 1 << guards.QUANTITIES.index("fitness")
+
+    def poisoned(config):
+        trainer = real_make_trainer(config)
+
+        def step(state):
+            state, metrics = trainer.step(state)
+            bad = jnp.where(state.generation >= 5, bit, 0).astype(jnp.int32)
+            return state, {**metrics, "nonfinite": metrics.get("nonfinite", 0) | bad}
+
+        return trainer._replace(step=step)
+
+    monkeypatch.setattr(runner, "make_trainer", poisoned)
+    config = Config(
+        env="toy",
+        algo="cem",
+        episode_length=10,
+        actor_hidden=(8,),
+        pop_size=4,
+        num_learners=0,
+        num_elites=2,
+        num_eval_episodes=1,
+        total_steps=400,
+    )
+    options = runner.RunOptions(checkpoint_every=2, tensorboard=False, compile_cache=None)
+    with caplog.at_level("INFO"):
+        assert runner.run(config, options, tmp_path / "run") == runner.EXIT_NONFINITE
+    assert "non-finite values at generation 5: fitness" in caplog.text
+    assert "the last good checkpoint is generation 4" in caplog.text
+    from cemrl_jax.checkpoint import Checkpointer
+
+    ck = Checkpointer(tmp_path / "run" / "checkpoints")
+    assert ck.all() == [2, 4]
+    ck.close()
+    assert json.loads((tmp_path / "run" / "policy" / "policy.json").read_text())["generation"] == 4

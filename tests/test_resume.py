@@ -1,0 +1,208 @@
+"""Resume: a run stopped by SIGTERM, then killed by SIGKILL, then resumed ends bit for bit where an
+uninterrupted run ends (CPU). The CLI runs as a subprocess; every subprocess here (and in
+test_cli.py) trains the same program, so with the shared compilation cache only the first compiles.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import yaml
+
+from cemrl_jax import Config, make_trainer
+from cemrl_jax.checkpoint import Checkpointer
+
+# Two vmapped seeds on the terminating toy task: episodes end early, so the seeds cross the budget
+# at different generations and the runner must freeze the first one while the other finishes.
+TINY_ARGS = [
+    "env=toy_terminating",
+    "episode_length=20",
+    "actor_hidden=[16]",
+    "critic_hidden=[32,32]",
+    "pop_size=4",
+    "num_learners=2",
+    "num_elites=2",
+    "batch_size=16",
+    "buffer_size=2000",
+    "start_steps=40",
+    "num_eval_episodes=2",
+    "num_seeds=2",
+    "total_steps=3000",
+    "checkpoint_every=5",
+]
+TIMEOUT = 900
+
+
+def shared_cache(tmp_path_factory) -> Path:
+    return tmp_path_factory.getbasetemp() / "cemrl_xla_cache"
+
+
+def cli_command(*args: str) -> list[str]:
+    return [sys.executable, "-m", "experiments.run", *args]
+
+
+def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        cli_command(*args), cwd=cwd, capture_output=True, text=True, timeout=TIMEOUT
+    )
+
+
+def csv_rows(run_dir: Path) -> int:
+    try:
+        return max(0, len((run_dir / "metrics.csv").read_text().splitlines()) - 1)
+    except FileNotFoundError:
+        return 0
+
+
+def wait_for_rows(run_dir: Path, rows: int, proc: subprocess.Popen) -> None:
+    deadline = time.monotonic() + TIMEOUT
+    while csv_rows(run_dir) < rows:
+        if proc.poll() is not None:
+            pytest.fail(
+                f"the run ended (status {proc.returncode}) before {rows} rows: {proc.stderr.read()}"
+            )
+        if time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail(f"no {rows} rows in {run_dir}/metrics.csv after {TIMEOUT} s")
+        time.sleep(0.02)
+
+
+def metrics_without_wall_time(run_dir: Path) -> list[list[str]]:
+    rows = list(csv.reader((run_dir / "metrics.csv").open()))
+    wall = rows[0].index("wall_time")
+    return [r[:wall] + r[wall + 1 :] for r in rows]
+
+
+def abstract_state(run_dir: Path):
+    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    trainer = make_trainer(Config.from_dict(saved["config"]))
+    seeds = range(saved["runner"]["seed"], saved["runner"]["seed"] + saved["runner"]["num_seeds"])
+    keys = jax.vmap(jax.random.key)(jnp.asarray(list(seeds), dtype=jnp.uint32))
+    return jax.eval_shape(jax.vmap(trainer.init), keys)
+
+
+def final_checkpoint(run_dir: Path):
+    ck = Checkpointer(run_dir / "checkpoints")
+    try:
+        return ck.restore(abstract_state(run_dir))
+    finally:
+        ck.close()
+
+
+def assert_same_tree(a, b) -> None:
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x, y = jax.random.key_data(x), jax.random.key_data(y)
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    """An uninterrupted run."""
+    run_dir = tmp_path_factory.mktemp("reference") / "run"
+    result = run_cli(
+        *TINY_ARGS,
+        f"compile_cache={shared_cache(tmp_path_factory)}",
+        f"hydra.run.dir={run_dir}",
+        cwd=run_dir.parent,
+    )
+    assert result.returncode == 0, result.stderr
+    return run_dir
+
+
+def test_sigterm_then_sigkill_then_resume_ends_like_an_uninterrupted_run(
+    tmp_path, tmp_path_factory, reference
+):
+    run_dir = tmp_path / "run"
+    cache = f"compile_cache={shared_cache(tmp_path_factory)}"
+
+    # 1. SIGTERM mid-run: a checkpoint at the generation it stopped at, a clean exit.
+    proc = subprocess.Popen(
+        cli_command(*TINY_ARGS, cache, f"hydra.run.dir={run_dir}"),
+        cwd=tmp_path,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    wait_for_rows(run_dir, 12, proc)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=TIMEOUT)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "checkpoint saved" in err and "Traceback" not in err
+    ck = Checkpointer(run_dir / "checkpoints")
+    stopped = ck.latest()
+    ck.close()
+    assert stopped is not None and stopped >= 6  # 12 rows = 6 generations of 2 seeds
+    assert f"stopped at generation {stopped}" in err
+
+    # 2. Resume, checkpointing every generation, and SIGKILL it mid-run (likely mid-write).
+    proc = subprocess.Popen(
+        cli_command(f"resume={run_dir}", "checkpoint_every=1"),
+        cwd=tmp_path,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    wait_for_rows(run_dir, 2 * stopped + 16, proc)
+    proc.kill()
+    proc.communicate(timeout=TIMEOUT)
+    ck = Checkpointer(run_dir / "checkpoints")  # opening it removes any half-written checkpoint
+    killed_at = ck.latest()
+    ck.close()
+    assert killed_at > stopped
+
+    # 3. Resume to the end: the same rows, policies and final state as the uninterrupted run.
+    result = run_cli(f"resume={run_dir}", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert f"resuming {run_dir} at generation {killed_at}" in result.stderr
+    assert metrics_without_wall_time(run_dir) == metrics_without_wall_time(reference)
+    for seed in (0, 1):
+        name = f"policy/seed{seed}.msgpack"
+        assert (run_dir / name).read_bytes() == (reference / name).read_bytes()
+    ours, theirs = final_checkpoint(run_dir), final_checkpoint(reference)
+    assert ours.generation == theirs.generation
+    assert_same_tree(ours.state, theirs.state)
+    for column, values in theirs.arrays.items():
+        if column != "wall_time":
+            np.testing.assert_array_equal(ours.arrays[column], values)
+
+
+def test_resume_with_other_shapes_fails_before_compiling(reference):
+    from experiments.run import build
+    from experiments.runner import Runner
+
+    values = {"resume": str(reference), "buffer_size": 4000}
+    config, options, resume = build(values, ["resume", "buffer_size"])
+    assert config.buffer_size == 4000 and config.env == "toy_terminating"
+    with pytest.raises(
+        ValueError,
+        match=r"changed: buffer_size 2000 -> 4000.*"
+        r"replay\.data\.obs: checkpoint has float32\[2, 2000, 2\]",
+    ):
+        Runner(config, options, Path(resume), resume=True)
+    with pytest.raises(ValueError, match="env cannot change"):
+        build({"resume": str(reference), "env": "ant"}, ["resume", "env"])
+
+
+def test_resuming_a_complete_run_does_nothing(tmp_path, reference, caplog):
+    from experiments.runner import RunOptions, read_run_config, run
+
+    run_dir = tmp_path / "done"
+    shutil.copytree(reference, run_dir)
+    saved = read_run_config(run_dir)
+    options = RunOptions(**{**saved["runner"], "compile_cache": None})
+    before = sorted(os.listdir(run_dir / "checkpoints"))
+    with caplog.at_level("INFO"):
+        assert run(Config.from_dict(saved["config"]), options, run_dir, resume=True) == 0
+    assert "is complete" in caplog.text and "compiled" not in caplog.text
+    assert sorted(os.listdir(run_dir / "checkpoints")) == before

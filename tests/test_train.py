@@ -1,0 +1,191 @@
+"""The whole trainer: it learns, it is reproducible, it vmaps over seeds, it counts steps right."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import EDGE_CONFIG, buffer_rows, check_generation, edge_done_rule, tiny_config
+
+from cemrl_jax import make_train
+
+# Calibration (16 seeds, this config, these XLA flags): the initial mean actor scores -2.6..7.7;
+# after 30 generations plain CEM (algo=cem) scores -1.5..7.7 (mean 3.6), CEM-TD3 with a critic
+# that cannot learn (critic_lr=1e-9) -13..5.3, and CEM-TD3 10.6..16.8 (mean 14.1; the optimal
+# policy scores ~17.6). The thresholds sit between.
+LEARN_CONFIG = tiny_config(
+    episode_length=20,
+    total_steps=6_000,  # 30 generations
+    start_steps=200,
+    batch_size=32,
+    buffer_size=10_000,
+    num_eval_episodes=10,
+)
+LEARN_THRESHOLD = 8.5  # every seed
+LEARN_MEAN_THRESHOLD = 10.0  # mean over the seeds
+LEARN_SEEDS = jax.random.split(jax.random.key(2024), 3)
+
+# Episodes of varying length, all ending early (conftest's toy_edge), a buffer of 97 transitions
+# that wraps, and a budget (613) no generation hits exactly.
+COUNT_CONFIG = EDGE_CONFIG
+COUNT_SEEDS = jax.random.split(jax.random.key(7), 2)
+
+
+def valid_rows(metrics, seed=None):
+    """NumPy metrics restricted to the generations that ran (of one seed if vmapped)."""
+    metrics = jax.tree.map(np.asarray, metrics)
+    if seed is not None:
+        metrics = jax.tree.map(lambda x: x[seed], metrics)
+    valid = metrics["valid"]
+    return {k: v[valid] for k, v in metrics.items()}
+
+
+@pytest.fixture(scope="module")
+def learn_runs():
+    train = jax.jit(jax.vmap(make_train(LEARN_CONFIG)))
+    return train, train(LEARN_SEEDS)
+
+
+@pytest.fixture(scope="module")
+def count_runs():
+    """Single runs of two seeds, and the same two seeds vmapped."""
+    single = jax.jit(make_train(COUNT_CONFIG))
+    runs = [single(key) for key in COUNT_SEEDS]
+    batched = jax.jit(jax.vmap(make_train(COUNT_CONFIG)))(COUNT_SEEDS)
+    return runs, batched
+
+
+def test_cem_td3_learns_the_toy_task(learn_runs):
+    _, (_, metrics) = learn_runs
+    finals = []
+    for seed in range(len(LEARN_SEEDS)):
+        rows = valid_rows(metrics, seed)
+        assert len(rows["eval_return"]) == 30
+        finals.append(rows["eval_return"][-3:].mean())  # the mean actor of the last generations
+        assert finals[-1] >= LEARN_THRESHOLD, rows["eval_return"]
+    assert np.mean(finals) >= LEARN_MEAN_THRESHOLD, finals
+
+
+def test_same_key_is_bit_identical(learn_runs):
+    train, (state, metrics) = learn_runs
+    state_again, metrics_again = train(LEARN_SEEDS)
+    for a, b in zip(jax.tree.leaves(metrics), jax.tree.leaves(metrics_again), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(
+        jax.tree.leaves(state.cem), jax.tree.leaves(state_again.cem), strict=True
+    ):  # final mean, variance, damp, elite
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(
+        jax.tree.leaves(state.critic), jax.tree.leaves(state_again.critic), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+    # ... and different seeds give different runs.
+    assert not np.array_equal(metrics["eval_return"][0], metrics["eval_return"][1])
+
+
+def test_healthy_runs_flag_nothing_nonfinite(learn_runs, count_runs):
+    _, (_, metrics) = learn_runs
+    assert np.all(np.asarray(metrics["nonfinite"]) == 0)
+    runs, _ = count_runs
+    for _, m in runs:
+        assert np.all(np.asarray(m["nonfinite"]) == 0)
+
+
+def test_metrics_rows_are_exactly_the_generations_run(learn_runs, count_runs):
+    _, (state, metrics) = learn_runs
+    runs, _ = count_runs
+    for final_state, m in [
+        (jax.tree.map(lambda x: x[0], state), jax.tree.map(lambda x: x[0], metrics))
+    ] + runs:
+        m = jax.tree.map(np.asarray, m)
+        num = int(final_state.generation)
+        np.testing.assert_array_equal(m["valid"], np.arange(len(m["valid"])) < num)
+        np.testing.assert_array_equal(m["generation"][:num], np.arange(1, num + 1))
+        for name, column in m.items():  # rows never reached stay zero
+            assert not np.any(column[num:]), name
+        assert m["env_steps"][num - 1] == int(final_state.total_steps)
+
+
+def test_toy_generations_count_every_step(learn_runs):
+    """No termination in `toy`: every generation counts pop_size * episode_length steps."""
+    _, (_, metrics) = learn_runs
+    rows = valid_rows(metrics, 0)
+    per_generation = LEARN_CONFIG.pop_size * LEARN_CONFIG.episode_length
+    np.testing.assert_array_equal(np.diff(rows["env_steps"], prepend=0), per_generation)
+    np.testing.assert_array_equal(rows["env_steps"][-1], LEARN_CONFIG.total_steps)
+
+
+def test_gradient_steps_follow_the_previous_generation(learn_runs):
+    """actor_steps = the previous generation's counted steps, once total_steps > start_steps."""
+    _, (_, metrics) = learn_runs
+    rows = valid_rows(metrics, 0)
+    before = np.concatenate([[0], rows["env_steps"][:-1]])  # counted steps when a generation starts
+    previous = np.diff(before, prepend=0)  # steps of the previous generation
+    learning = before > LEARN_CONFIG.start_steps
+    np.testing.assert_array_equal(rows["actor_steps"], np.where(learning, previous, 0))
+    num_learners = LEARN_CONFIG.num_learners
+    np.testing.assert_array_equal(
+        rows["critic_steps"], rows["actor_steps"] // num_learners * num_learners
+    )
+    assert learning.sum() == 28  # 200 < 400: generations 3..30 learn (strict >)
+    assert np.all(rows["critic_loss"][~learning] == 0) and np.all(rows["critic_loss"][learning] > 0)
+
+
+def test_eval_is_logged_against_the_mean_that_generated_the_population(learn_runs, count_runs):
+    _, (_, metrics) = learn_runs
+    runs, _ = count_runs
+    for rows in [valid_rows(metrics, 0)] + [valid_rows(m) for _, m in runs]:
+        np.testing.assert_array_equal(
+            rows["eval_env_steps"], np.concatenate([[0], rows["env_steps"][:-1]])
+        )
+
+
+def test_counted_steps_and_the_crossing_generation(count_runs):
+    runs, _ = count_runs
+    config = COUNT_CONFIG
+    for state, metrics in runs:
+        rows = valid_rows(metrics)
+        steps = rows["env_steps"]
+        per_generation = np.diff(steps, prepend=0)
+        assert len(set(per_generation.tolist())) > 1  # lengths really vary
+        assert np.all(per_generation >= config.pop_size)
+        assert np.all(per_generation <= config.pop_size * config.episode_length)
+        # The generation that crosses the budget completes, and it is the last one.
+        assert steps[-1] >= config.total_steps > steps[-2]
+        assert steps[-1] > config.total_steps  # 613 is not hit exactly: it was crossed
+        # The buffer holds the last buffer_size counted steps; the last generation's rows are
+        # its population's episodes (tests/test_edge_cases.py checks every generation).
+        capacity = config.buffer_size
+        assert int(state.replay.size) == min(steps[-1], capacity)
+        assert int(state.replay.insert_pos) == steps[-1] % capacity
+        last = int(per_generation[-1])
+        rows_last = buffer_rows(state.replay, (steps[-1] - last) % capacity, last)
+        last_metrics = {k: v[-1] for k, v in rows.items()}
+        check_generation(config, last_metrics, rows_last, edge_done_rule)
+
+
+def test_vmap_over_seeds_equals_single_runs(count_runs):
+    runs, (batched_state, batched_metrics) = count_runs
+    for i, (state, metrics) in enumerate(runs):
+        one = jax.tree.map(lambda x, i=i: x[i], (batched_state, batched_metrics))
+        assert one[1]["valid"].sum() == metrics["valid"].sum()
+        for a, b in zip(jax.tree.leaves(one), jax.tree.leaves((state, metrics)), strict=True):
+            if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+                np.testing.assert_array_equal(jax.random.key_data(a), jax.random.key_data(b))
+            elif jnp.issubdtype(a.dtype, jnp.floating):
+                np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+            else:
+                np.testing.assert_array_equal(a, b)
+    # The two seeds really ran different numbers of steps (vmapped while_loop, batched predicate).
+    assert runs[0][0].total_steps != runs[1][0].total_steps
+
+
+def test_second_call_of_the_jitted_step_does_not_compile_again(edge_trainer):
+    _, init, step, traces = edge_trainer
+    state = init(jax.random.key(0))
+    num_traces = len(traces)  # another test may have traced it already (a shared fixture)
+    for _ in range(3):
+        state, _ = step(state)
+    assert len(traces) == max(num_traces, 1)
+    assert step._cache_size() == 1
