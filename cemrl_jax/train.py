@@ -220,8 +220,9 @@ def play_noisy(
     def policy(params, obs, noise_t):
         return jnp.clip(actor.apply(params, obs) + noise_t, -actor.max_action, actor.max_action)
 
-    episodes = rollout_batch(jax.random.split(key_reset, num), env, policy, batch_params, length,
-                             noise)
+    episodes = rollout_batch(
+        jax.random.split(key_reset, num), env, policy, batch_params, length, noise
+    )
     return (
         _take(episodes, slice(0, pop_size)),
         _take(episodes, slice(pop_size, pop_size + num_eval)),

@@ -19,6 +19,7 @@ import dataclasses
 import difflib
 import io
 import os
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -183,6 +184,12 @@ def build(values: dict[str, Any], explicit: list[str]) -> tuple[Config, RunOptio
 
 def train(cfg) -> None:
     """Hydra's task: one run in Hydra's output directory (the run directory itself on resume)."""
+    status = _train(cfg)
+    if status != 0:
+        sys.exit(status)
+
+
+def _train(cfg) -> int:
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf
 
@@ -199,11 +206,9 @@ def train(cfg) -> None:
     except ValueError as e:
         fail(str(e))
     try:
-        status = runner.run()
+        return runner.run()
     finally:
         runner.close()
-    if status != 0:
-        sys.exit(status)
 
 
 def _register_hydra() -> None:
@@ -229,6 +234,14 @@ def _register_hydra() -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
+    try:
+        _main(argv)
+    except KeyboardInterrupt:  # Ctrl-C while setting up or compiling, or a second Ctrl-C
+        print("interrupted; the checkpoints written so far are intact", file=sys.stderr)
+        sys.exit(128 + signal.SIGINT)
+
+
+def _main(argv: list[str] | None) -> None:
     import hydra
 
     argv = list(sys.argv[1:] if argv is None else argv)

@@ -143,7 +143,8 @@ def make_driver(options: RunOptions, trainer):
             new_state, metrics = jax.lax.cond(
                 active, trainer.step, lambda s: (s, zeros), state
             )  # a finished seed keeps its state
-        return new_state, {**metrics, "active": active}
+        counters = {"generation": new_state.generation, "env_steps": new_state.total_steps}
+        return new_state, {**counters, **metrics, "active": active}
 
     def drive(state, budget):
         if options.chunk == 1:
@@ -175,6 +176,8 @@ class StopRequest:
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
             for signum in self.SIGNALS:
+                if signal.getsignal(signum) is signal.SIG_IGN:
+                    continue  # e.g. SIGINT of a background job or under nohup: stay deaf to it
                 self._previous[signum] = signal.signal(signum, self._handle)
         return self
 
@@ -404,7 +407,7 @@ class Runner:
         num_rows = len(arrays[self.columns[0]]) if self.columns else 0
         self.history = [{c: arrays[c][i] for c in self.columns} for i in range(num_rows)]
         for row in self.history:
-            self.returns[int(row["seed"])] = float(row["eval_return"])
+            self.returns[int(row["seed"])] = float(row.get("eval_return", math.nan))
         self.generation = self.last_checkpoint = restored.generation
         self.total_steps = np.asarray(saved["total_steps"], np.int64)
         self.wall_before = float(saved["wall_time"])
@@ -428,6 +431,8 @@ class Runner:
             f"{env.action_size}) | {seed_text} | {config.total_steps:,} steps | "
             f"{device.device_kind} | ~{self.need / 2**30:.2f} GiB | {self.run_dir}"
         )
+        if self.options.deterministic:
+            log.info(f"deterministic: XLA_FLAGS={os.environ.get('XLA_FLAGS', '')}")
 
     def _compile(self):
         start = time.monotonic()
@@ -499,7 +504,7 @@ class Runner:
                 return EXIT_NONFINITE
             self.history.extend(rows)
             for row in rows:
-                self.returns[row["seed"]] = float(row["eval_return"])
+                self.returns[row["seed"]] = float(row.get("eval_return", math.nan))
             progress.update(self.total_steps.tolist(), self.generation, self.mean_return)
             every = self.options.checkpoint_every  # at multiples of it, also after a resume
             if (

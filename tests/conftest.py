@@ -6,8 +6,8 @@ fast to compile as the default and still quick to run; every comparison a test m
 computations compiled under the same flags.
 
 Two test-only toy environments are registered next to `toy`, `toy_terminating` and `toy_nan`:
-`toy_first_step` (every episode ends at its first step) and `toy_edge` (about 30% of episodes end
-at their first step, none lasts more than EDGE_MAX_STEPS steps).
+`toy_first_step` (every episode ends at its first step), `toy_edge` (about 30% of episodes end
+at their first step, none lasts more than EDGE_MAX_STEPS steps) and `toy_fixed_start`.
 """
 
 from __future__ import annotations
@@ -88,7 +88,16 @@ def edge_done_rule(obs0: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
     return (first | far | (t >= EDGE_MAX_STEPS)).astype(np.float32)
 
 
+class FixedStartEnv(PointEnv):
+    """`toy` from one start point: a deterministic policy has a deterministic return."""
+
+    def reset(self, rng):
+        state = super().reset(rng)
+        return state.replace(obs=jnp.array([0.6, -0.8]))
+
+
 TOY_ENVS.setdefault("toy_first_step", lambda: PointEnv(terminate_radius=0.0))
+TOY_ENVS.setdefault("toy_fixed_start", FixedStartEnv)
 TOY_ENVS.setdefault("toy_edge", EdgeEnv)
 
 # Episodes of varying length that all end early, and a buffer size no length pattern divides.

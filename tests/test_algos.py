@@ -26,7 +26,7 @@ BASE = dict(
 # CEM alone searches slowly: a smaller actor and a larger, slower-decaying variance. CEM-TD3's
 # own learning check is tests/test_train.py's (one compilation of it is enough per suite).
 CASES = {
-    "cem_ddpg": dict(total_steps=4_000),
+    "cem_ddpg": dict(total_steps=6_000),
     "cem": dict(
         total_steps=40_000, actor_hidden=(4,), sigma_init=3e-2, damp_init=3e-2, damp_final=1e-2
     ),

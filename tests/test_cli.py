@@ -233,3 +233,51 @@ def test_a_nonfinite_generation_stops_without_saving_it(tmp_path, monkeypatch, c
     assert ck.all() == [2, 4]
     ck.close()
     assert json.loads((tmp_path / "run" / "policy" / "policy.json").read_text())["generation"] == 4
+
+
+def test_wandb_logs_one_step_per_generation_when_enabled(tmp_path, monkeypatch):
+    """W&B is imported only when enabled; a fake module records what the logger sends."""
+    import types
+
+    from cemrl_jax.logger import MetricsLogger
+
+    calls = []
+    fake = types.SimpleNamespace(
+        util=types.SimpleNamespace(generate_id=lambda: "abc123"),
+        init=lambda **kwargs: calls.append(("init", kwargs)) or fake_run,
+    )
+    fake_run = types.SimpleNamespace(
+        log=lambda values: calls.append(("log", values)), finish=lambda: calls.append("finish")
+    )
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    logger = MetricsLogger(
+        tmp_path,
+        [0, 1],
+        ["seed", "generation", "env_steps", "eval_return"],
+        tensorboard=False,
+        wandb={"project": "p"},
+    )
+    logger.log(
+        [
+            {"seed": 0, "generation": 1, "env_steps": 80, "eval_return": 1.5},
+            {"seed": 1, "generation": 1, "env_steps": 70, "eval_return": 2.5},
+        ]
+    )
+    logger.close()
+    assert calls[0] == (
+        "init",
+        {"id": "abc123", "resume": "allow", "dir": str(tmp_path), "project": "p"},
+    )
+    assert calls[1] == (
+        "log",
+        {
+            "seed0/generation": 1.0,
+            "seed0/env_steps": 80.0,
+            "seed0/eval_return": 1.5,
+            "seed1/generation": 1.0,
+            "seed1/env_steps": 70.0,
+            "seed1/eval_return": 2.5,
+        },
+    )
+    assert calls[2] == "finish" and (tmp_path / "wandb_id.txt").read_text() == "abc123\n"
+    assert (tmp_path / "metrics.csv").read_text().splitlines()[1] == "0,1,80,1.5"

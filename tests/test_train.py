@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from conftest import EDGE_CONFIG, buffer_rows, check_generation, edge_done_rule, tiny_config
 
-from cemrl_jax import make_train
+from cemrl_jax import make_train, make_trainer
+from cemrl_jax.rollout import rollout
 
 # Calibration (16 seeds, this config, these XLA flags): the initial mean actor scores -2.6..7.7;
 # after 30 generations plain CEM (algo=cem) scores -1.5..7.7 (mean 3.6), CEM-TD3 with a critic
@@ -189,3 +190,24 @@ def test_second_call_of_the_jitted_step_does_not_compile_again(edge_trainer):
         state, _ = step(state)
     assert len(traces) == max(num_traces, 1)
     assert step._cache_size() == 1
+
+
+def test_eval_plays_the_mean_that_generated_the_population():
+    """From a fixed start the mean actor's return is deterministic: it must be the old mean's."""
+    config = tiny_config(env="toy_fixed_start", algo="cem", num_learners=0, sigma_init=0.1)
+    trainer = make_trainer(config)
+    step = jax.jit(trainer.step)
+
+    @jax.jit
+    def mean_return(params):
+        env, policy, length = trainer.env, trainer.actor.apply, config.episode_length
+        return rollout(jax.random.key(0), env, policy, params, length).episode_return
+
+    state = jax.jit(trainer.init)(jax.random.key(0))
+    for _ in range(3):
+        new_state, metrics = step(state)
+        old, new = float(mean_return(state.cem.mean)), float(mean_return(new_state.cem.mean))
+        assert abs(old - new) > 1e-3  # the two candidates differ
+        np.testing.assert_allclose(float(metrics["eval_return"]), old, rtol=1e-5)
+        assert float(metrics["eval_return_std"]) < 1e-5  # every evaluation episode is the same
+        state = new_state
