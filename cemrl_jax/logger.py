@@ -11,7 +11,6 @@ actor was formed (`eval_env_steps`), everything else at the counted steps after 
 from __future__ import annotations
 
 import csv
-import io
 import math
 import os
 from collections.abc import Sequence
@@ -39,23 +38,8 @@ def format_value(value: Any) -> str:
     if isinstance(value, np.floating):
         return str(value)  # numpy prints the shortest round-trip repr of its own precision
     if isinstance(value, float):
-        return f"{value:.3f}" if math.isfinite(value) else str(value)
+        return repr(value)
     return str(value)
-
-
-def read_csv(path: str | os.PathLike) -> list[Row]:
-    """Rows of a metrics.csv as floats (a half-written last line is skipped)."""
-    text = Path(path).read_text()
-    if not text.endswith("\n"):
-        text = text[: text.rfind("\n") + 1]
-    reader = csv.DictReader(io.StringIO(text))
-    rows = []
-    for raw in reader:
-        try:
-            rows.append({k: float(v) for k, v in raw.items() if v not in (None, "")})
-        except ValueError:
-            continue
-    return rows
 
 
 class MetricsLogger:

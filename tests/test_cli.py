@@ -151,7 +151,7 @@ def test_a_wrong_type_fails_in_one_line_without_traceback(tmp_path):
     [
         (["total_step=100"], "error: unknown key 'total_step' (did you mean 'total_steps'?)"),
         (["env=antt"], "error: env='antt' is unknown (did you mean 'ant'?); choose one of: ant,"),
-        (["algo=td3"], "error: algo='td3' has no preset in experiments/conf/algo yet"),
+        (["algo=td4"], "error: algo='td4'"),
         (["-m", "env=toy,hoper"], "error: env='hoper' is unknown (did you mean 'hopper'?)"),
     ],
 )

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from cemrl_jax.envs import PointEnv, make_env
 from cemrl_jax.networks import make_actor
-from cemrl_jax.rollout import rollout
+from cemrl_jax.rollout import rollout, rollout_batch
 
 LENGTH = 20
 
@@ -158,6 +158,52 @@ def test_nan_after_termination_does_not_leak_into_the_return():
     episode = jax.jit(lambda k: rollout(k, env, linear_policy, RUNAWAY, 4))(jax.random.key(1))
     assert np.isnan(np.asarray(episode.transitions.reward[1:])).all()
     assert np.isfinite(float(episode.episode_return)) and int(episode.length) == 1
+
+
+# --- rollout_batch: one while_loop for a batch, stopping once every episode has ended -------------
+
+
+def assert_batch_equals_rollouts(batch, singles):
+    """Valid steps equal `rollout`'s exactly; slots after the batch stopped are zero."""
+    np.testing.assert_array_equal(batch.mask, singles.mask)
+    np.testing.assert_array_equal(batch.length, singles.length)
+    np.testing.assert_array_equal(batch.episode_return, singles.episode_return)
+    mask = np.asarray(batch.mask)
+    stop = int(np.asarray(batch.length).max())  # the loop ran this many steps
+    for name in ("obs", "action", "reward", "next_obs", "done"):
+        b, s = (
+            np.asarray(getattr(batch.transitions, name)),
+            np.asarray(getattr(singles.transitions, name)),
+        )
+        np.testing.assert_array_equal(b[mask], s[mask], err_msg=name)
+        assert not np.any(b[:, stop:]), name
+
+
+def test_rollout_batch_equals_vmapped_rollouts_and_stops_early(runaway_episodes):
+    env, keys, singles = runaway_episodes
+    params = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(keys), *jnp.shape(x))), RUNAWAY)
+    batch = jax.jit(lambda k, p: rollout_batch(k, env, linear_policy, p, LENGTH))(keys, params)
+    assert int(np.asarray(batch.length).max()) < LENGTH  # every episode ended early
+    assert_batch_equals_rollouts(batch, singles)
+
+
+def test_rollout_batch_with_an_actor_and_step_inputs(actor_setup):
+    env, actor, params, _ = actor_setup
+    keys = jax.random.split(jax.random.key(8), 6)
+    batch_params = jax.tree.map(lambda x: jnp.stack([x * (1 + i) for i in range(6)]), params)
+    noise = jax.random.normal(jax.random.key(9), (6, LENGTH, env.action_size))
+
+    def policy(p, obs, noise_t):
+        return jnp.clip(actor.apply(p, obs) + noise_t, -1.0, 1.0)
+
+    @jax.jit
+    def both(keys, batch_params, noise):
+        singles = jax.vmap(lambda k, p, n: rollout(k, env, policy, p, LENGTH, n))(
+            keys, batch_params, noise
+        )
+        return rollout_batch(keys, env, policy, batch_params, LENGTH, noise), singles
+
+    assert_batch_equals_rollouts(*both(keys, batch_params, noise))
 
 
 # --- property: masked rollouts count exactly the real steps ---------------------------------------

@@ -175,14 +175,25 @@ def test_critic_loss_with_default_noise():
     assert not np.isclose(loss, noiseless, rtol=1e-4)  # the noise is really there
 
 
-def test_actor_loss_is_minus_mean_q1():
+@pytest.mark.parametrize("offset", [-10.0, 10.0])
+def test_actor_loss_is_minus_mean_q1(offset):
+    """Q2 = Q1 + offset everywhere: min, max or Q2 instead of Q1 would all give another value."""
     td3, actor_params, critic_params, _ = setup(TD3_CONFIG)
+    last = sorted(critic_params["params"]["VmapMLP_0"])[-1]  # the output layer
+
+    def twin_of_q1(path, p):  # twin 1 := twin 0, its output bias shifted by `offset`
+        p = p.at[1].set(p[0])
+        if last in jax.tree_util.keystr(path) and "bias" in jax.tree_util.keystr(path):
+            p = p.at[1].add(offset)
+        return p
+
+    critic_params = jax.tree_util.tree_map_with_path(twin_of_q1, critic_params)
     batch = make_batch(5)
     obs = np.asarray(batch.obs, np.float64)
     q = np_critic(critic_params, obs, np_actor(actor_params, obs))
+    np.testing.assert_allclose(q[1] - q[0], offset, rtol=1e-5)
     loss = td3.actor_loss(actor_params, critic_params, batch)
     np.testing.assert_allclose(loss, -q[0].mean(), rtol=1e-5)
-    assert not np.isclose(-q[1].mean(), -q[0].mean(), rtol=1e-3)  # Q2 would give another value
 
 
 def test_update_critic_is_adam_then_polyak():
