@@ -49,12 +49,21 @@ def learn_runs():
 
 
 @pytest.fixture(scope="module")
-def count_runs():
-    """Single runs of two seeds, and the same two seeds vmapped."""
-    single = jax.jit(make_train(COUNT_CONFIG))
-    runs = [single(key) for key in COUNT_SEEDS]
+def count_runs(edge_trainer):
+    """Two seeds of COUNT_CONFIG through `jax.vmap(make_train)`, split per seed, and the same two
+    seeds as single runs: a Python loop over the jitted generation step (shared with other tests)
+    with train()'s stopping rule."""
     batched = jax.jit(jax.vmap(make_train(COUNT_CONFIG)))(COUNT_SEEDS)
-    return runs, batched
+    runs = [jax.tree.map(lambda x, i=i: x[i], batched) for i in range(len(COUNT_SEEDS))]
+    _, init, step, _ = edge_trainer
+    singles = []
+    for key in COUNT_SEEDS:
+        state, rows = init(key), []
+        while state.total_steps < COUNT_CONFIG.total_steps:
+            state, metrics = step(state)
+            rows.append(metrics)
+        singles.append((state, jax.tree.map(lambda *xs: np.stack(xs), *rows)))
+    return runs, singles
 
 
 def test_cem_td3_learns_the_toy_task(learn_runs):
@@ -90,7 +99,7 @@ def test_healthy_runs_flag_nothing_nonfinite(learn_runs, count_runs):
     assert np.all(np.asarray(metrics["nonfinite"]) == 0)
     runs, _ = count_runs
     for _, m in runs:
-        assert np.all(np.asarray(m["nonfinite"]) == 0)
+        assert np.all(np.asarray(m["nonfinite"])[np.asarray(m["valid"])] == 0)
 
 
 def test_metrics_rows_are_exactly_the_generations_run(learn_runs, count_runs):
@@ -167,11 +176,17 @@ def test_counted_steps_and_the_crossing_generation(count_runs):
 
 
 def test_vmap_over_seeds_equals_single_runs(count_runs):
-    runs, (batched_state, batched_metrics) = count_runs
-    for i, (state, metrics) in enumerate(runs):
-        one = jax.tree.map(lambda x, i=i: x[i], (batched_state, batched_metrics))
-        assert one[1]["valid"].sum() == metrics["valid"].sum()
-        for a, b in zip(jax.tree.leaves(one), jax.tree.leaves((state, metrics)), strict=True):
+    runs, singles = count_runs
+    for (state, metrics), (single_state, single_metrics) in zip(runs, singles, strict=True):
+        num = int(single_state.generation)
+        assert int(state.generation) == num == len(single_metrics["generation"])
+        assert set(metrics) == set(single_metrics) | {"valid"}
+        rows = {k: np.asarray(v)[:num] for k, v in metrics.items() if k != "valid"}
+        for a, b in zip(
+            jax.tree.leaves((state, rows)),
+            jax.tree.leaves((single_state, single_metrics)),
+            strict=True,
+        ):
             if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
                 np.testing.assert_array_equal(jax.random.key_data(a), jax.random.key_data(b))
             elif jnp.issubdtype(a.dtype, jnp.floating):
