@@ -251,18 +251,41 @@ def test_ddpg_variant():
     )
 
 
+@functools.cache
+def probe_fit(twin_critic: bool):
+    """A jitted `fit(key, critic_state, actor_params, data)`: 1500 critic updates (batch 64)."""
+    config = (TD3_CONFIG if twin_critic else DDPG_CONFIG).replace(
+        discount=0.5, tau=0.05, critic_lr=3e-3
+    )
+    td3, _, _, _ = setup(config)
+
+    @jax.jit
+    def fit(key, state, actor_params, data):
+        num = data.reward.shape[0]
+
+        def body(state, key):
+            key_batch, key_noise = jax.random.split(key)
+            idx = jax.random.randint(key_batch, (64,), 0, num)
+            batch = jax.tree.map(lambda x: x[idx], data)
+            return td3.update_critic(key_noise, state, actor_params, batch)[0], None
+
+        return jax.lax.scan(body, state, jax.random.split(key, 1500))[0]
+
+    return config, td3, fit
+
+
 @pytest.mark.parametrize(
-    "config, done, expected",
+    "twin_critic, done, expected",
     [
-        (TD3_CONFIG, 0.0, 2.0),  # Q = 1 + 0.5 Q  =>  1 / (1 - 0.5)
-        (TD3_CONFIG, 1.0, 1.0),  # terminal: no bootstrap
-        (DDPG_CONFIG, 0.0, 2.0),
+        (True, 0.0, 2.0),  # Q = 1 + 0.5 Q  =>  1 / (1 - 0.5)
+        (True, 1.0, 1.0),  # terminal: no bootstrap
+        (False, 0.0, 2.0),  # DDPG
     ],
     ids=["td3", "td3-done", "ddpg"],
 )
-def test_probe_constant_reward_gives_q_of_the_geometric_series(config, done, expected):
-    config = config.replace(discount=0.5, tau=0.05, critic_lr=3e-3)
-    td3, actor_params, critic_params, _ = setup(config)
+def test_probe_constant_reward_gives_q_of_the_geometric_series(twin_critic, done, expected):
+    config, td3, fit = probe_fit(twin_critic)
+    _, actor_params, critic_params, _ = setup(config)
     rng = np.random.default_rng(0)
     num = 256
     data = Transition(
@@ -272,18 +295,7 @@ def test_probe_constant_reward_gives_q_of_the_geometric_series(config, done, exp
         next_obs=jnp.asarray(rng.uniform(-1, 1, (num, OBS)), jnp.float32),
         done=jnp.full(num, done),
     )
-
-    @jax.jit
-    def fit(key, state):
-        def body(state, key):
-            key_batch, key_noise = jax.random.split(key)
-            idx = jax.random.randint(key_batch, (64,), 0, num)
-            batch = jax.tree.map(lambda x: x[idx], data)
-            return td3.update_critic(key_noise, state, actor_params, batch)[0], None
-
-        return jax.lax.scan(body, state, jax.random.split(key, 1500))[0]
-
-    state = fit(jax.random.key(0), td3.init_critic(critic_params))
-    q = make_critic(config).apply(state.params, data.obs, data.action)  # [num_critics, num]
+    state = fit(jax.random.key(0), td3.init_critic(critic_params), actor_params, data)
+    q = jax.jit(make_critic(config).apply)(state.params, data.obs, data.action)  # [critics, num]
     assert abs(float(q.mean()) - expected) < 0.02
     np.testing.assert_allclose(q, expected, atol=0.1)
