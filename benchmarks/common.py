@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime
+import fcntl
 import json
 import os
 import platform
@@ -29,15 +31,60 @@ def timed_compile(fn: Callable, *args) -> tuple[Callable, float]:
     return compiled, time.perf_counter() - start
 
 
+_LOCK_DEPTH = [0]  # nesting depth of exclusive() in this process
+
+
+@contextlib.contextmanager
+def exclusive():
+    """Holds the GPU alone while timing, when `BENCH_LOCK` names a lock file.
+
+    Benchmarks launched side by side (`benchmarks.suite`) then compile in parallel, on the host's
+    cores, but time one at a time, so no measurement shares the card. Without `BENCH_LOCK`: no-op.
+    """
+    path = os.environ.get("BENCH_LOCK")
+    if not path or _LOCK_DEPTH[0]:  # no lock asked for, or this process holds it already
+        _LOCK_DEPTH[0] += 1
+        try:
+            yield
+        finally:
+            _LOCK_DEPTH[0] -= 1
+        return
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        _LOCK_DEPTH[0] += 1
+        try:
+            yield
+        finally:
+            _LOCK_DEPTH[0] -= 1
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def compiled(fn: Callable, *args) -> Callable:
+    """`fn` compiled ahead of time for `args` when it is jitted (compiling needs no lock)."""
+    return fn.lower(*args).compile() if hasattr(fn, "lower") else fn
+
+
+def locked_call(fn: Callable, *args):
+    """`fn(*args)`, compiled outside `exclusive()` and run inside it (untimed GPU work)."""
+    fn = compiled(fn, *args)
+    with exclusive():
+        return block(fn(*args))
+
+
 def median_time(fn: Callable, *args, repeats: int = 5, warmup: int = 1) -> float:
-    """Median wall-clock seconds of `fn(*args)` (results blocked on)."""
-    for _ in range(warmup):
-        block(fn(*args))
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        block(fn(*args))
-        times.append(time.perf_counter() - start)
+    """Median wall-clock seconds of `fn(*args)` (results blocked on).
+
+    Compiles ahead of time outside `exclusive()`; the warm-up and timed calls run inside it.
+    """
+    fn = compiled(fn, *args)
+    with exclusive():
+        for _ in range(warmup):
+            block(fn(*args))
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            block(fn(*args))
+            times.append(time.perf_counter() - start)
     return statistics.median(times)
 
 
@@ -70,3 +117,17 @@ def write_json(path: str | None, payload: dict) -> None:
     with open(path, "w") as f:
         json.dump({"card": card_name(), "xla_flags": os.environ.get("XLA_FLAGS", ""), **payload},
                   f, indent=2)
+
+
+def parse_overrides(pairs) -> dict:
+    """`["episode_length=100", "actor_hidden=[64,64]"]` -> typed Config overrides."""
+    import ast
+
+    out = {}
+    for pair in pairs:
+        key, _, value = pair.partition("=")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out

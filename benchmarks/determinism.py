@@ -20,8 +20,7 @@ import time
 import jax
 import numpy as np
 
-from benchmarks.common import card_name, table
-from benchmarks.throughput import parse_overrides
+from benchmarks.common import card_name, exclusive, parse_overrides, table
 from cemrl_jax import Config, make_train
 
 FLAG = "--xla_gpu_deterministic_ops=true"
@@ -34,11 +33,12 @@ def one_variant(config: Config) -> dict:
     compiled = train.lower(key).compile()
     compile_s = time.perf_counter() - start
     results, times = [], []
-    for _ in range(2):
-        start = time.perf_counter()
-        out = jax.block_until_ready(compiled(key))
-        times.append(time.perf_counter() - start)
-        results.append(jax.tree.map(np.asarray, out))
+    with exclusive():
+        for _ in range(2):
+            start = time.perf_counter()
+            out = jax.block_until_ready(compiled(key))
+            times.append(time.perf_counter() - start)
+            results.append(jax.tree.map(np.asarray, out))
     a, b = (jax.tree.leaves(r) for r in results)
     mismatched = sum(not np.array_equal(x, y, equal_nan=True) for x, y in zip(a, b, strict=True))
     return {"compile_s": compile_s, "run_s": min(times), "leaves": len(a),

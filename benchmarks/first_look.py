@@ -15,8 +15,7 @@ import time
 import jax
 import numpy as np
 
-from benchmarks.common import header, table, write_json
-from benchmarks.throughput import parse_overrides
+from benchmarks.common import exclusive, header, parse_overrides, table, write_json
 from cemrl_jax import Config, make_train
 
 
@@ -27,10 +26,11 @@ def run(config: Config, num_seeds: int) -> dict:
     start = time.perf_counter()
     compiled = fn.lower(keys).compile()
     compile_s = time.perf_counter() - start
-    start = time.perf_counter()
-    state, metrics = compiled(keys)
-    jax.block_until_ready(metrics)
-    run_s = time.perf_counter() - start
+    with exclusive():
+        start = time.perf_counter()
+        state, metrics = compiled(keys)
+        jax.block_until_ready(metrics)
+        run_s = time.perf_counter() - start
     valid = np.asarray(metrics["valid"])  # [num_seeds, rows]
     gens = valid.sum(axis=1)
     steps = np.asarray(state.total_steps)

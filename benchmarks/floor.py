@@ -16,17 +16,16 @@ import argparse
 import jax
 import jax.numpy as jnp
 
-from benchmarks.common import header, median_time, table, write_json
+from benchmarks.common import header, median_time, parse_overrides, table, write_json
 from cemrl_jax import Config, replay
 from cemrl_jax import train as train_lib
-from cemrl_jax.envs import make_env
+from cemrl_jax.envs import env_from_config, observation_size
 from cemrl_jax.networks import make_actor, make_critic
 from cemrl_jax.td3 import make_td3
 
 
-def env_step_seconds(name: str, backend: str, batch: int, steps: int = 200) -> float:
+def env_step_seconds(env, batch: int, steps: int = 200) -> float:
     """Seconds per vmapped `env.step` at `batch`, inside a `lax.scan` of `steps` steps."""
-    env = make_env(name, backend)
     key = jax.random.key(0)
     states = jax.vmap(env.reset)(jax.random.split(key, batch))
     actions = jax.random.uniform(key, (batch, env.action_size), minval=-1, maxval=1)
@@ -94,10 +93,10 @@ def measure(envs, backend: str, config: Config, parts=("env", "learner")) -> lis
     batch = config.pop_size + config.num_eval_episodes
     learner = None
     for name in envs:
-        env = make_env(name, backend)
-        env_s = env_step_seconds(name, backend, batch) if "env" in parts else float("nan")
+        env = env_from_config(config.replace(env=name, backend=backend))
+        env_s = env_step_seconds(env, batch) if "env" in parts else float("nan")
         if "learner" in parts and learner is None:  # the same sizes within a few inputs
-            learner = learner_step_seconds(config, env.observation_size, env.action_size)
+            learner = learner_step_seconds(config, observation_size(env), env.action_size)
         critic_s, actor_s, empty_s = learner or (float("nan"),) * 3
         actor_steps = config.pop_size * config.episode_length
         rows.append({
@@ -125,9 +124,10 @@ def main(argv=None):
     parser.add_argument("--backend", default="mjx")
     parser.add_argument("--loop-unroll", type=int, default=1)
     parser.add_argument("--parts", default="env,learner")
+    parser.add_argument("--set", nargs="*", default=[], help="Config overrides key=value")
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
-    config = Config(loop_unroll=args.loop_unroll)
+    config = Config(loop_unroll=args.loop_unroll, **parse_overrides(args.set))
     rows = measure(args.envs.split(","), args.backend, config, args.parts.split(","))
     print(header())
     print(f"loop_unroll={args.loop_unroll}")

@@ -20,7 +20,7 @@ import argparse
 import jax
 import jax.numpy as jnp
 
-from benchmarks.common import header, median_time, table, write_json
+from benchmarks.common import header, locked_call, median_time, table, write_json
 from cemrl_jax.envs import make_env
 
 VARIANTS = {
@@ -33,10 +33,9 @@ REFERENCE = {"opt.iterations": 100, "opt.ls_iterations": 100}
 
 
 def env_with(name: str, options: dict | None):
-    env = make_env(name, "mjx")
-    if options:
-        env.sys = env.sys.tree_replace(options)
-    return env
+    options = options or {}
+    return make_env(name, "mjx", options.get("opt.iterations", 0),
+                    options.get("opt.ls_iterations", 0))
 
 
 def step_time(env, batch: int, steps: int = 100) -> float:
@@ -63,7 +62,7 @@ def random_episode_returns(env, episodes: int = 16, steps: int = 200) -> jax.Arr
         return (s, alive & (s.done == 0), ret), s.pipeline_state.qvel
 
     init = (states, jnp.ones((episodes,), bool), jnp.zeros((episodes,)))
-    (_, _, ret), qvel = jax.jit(lambda i: jax.lax.scan(body, i, actions))(init)
+    (_, _, ret), qvel = locked_call(jax.jit(lambda i: jax.lax.scan(body, i, actions)), init)
     return ret, qvel
 
 
@@ -71,8 +70,8 @@ def one_step_error(env, ref_env, visited) -> float:
     """Mean |qvel| difference after one step from the same visited states."""
     key = jax.random.key(2)
     a = jax.random.uniform(key, (visited.obs.shape[0], env.action_size), minval=-1, maxval=1)
-    v = jax.jit(jax.vmap(env.step))(visited, a).pipeline_state.qvel
-    r = jax.jit(jax.vmap(ref_env.step))(visited, a).pipeline_state.qvel
+    v = locked_call(jax.jit(jax.vmap(env.step)), visited, a).pipeline_state.qvel
+    r = locked_call(jax.jit(jax.vmap(ref_env.step)), visited, a).pipeline_state.qvel
     return float(jnp.mean(jnp.abs(v - r)) / (jnp.mean(jnp.abs(r)) + 1e-9))
 
 
@@ -80,9 +79,10 @@ def visited_states(env, count: int = 256, steps: int = 50):
     key = jax.random.key(3)
     states = jax.vmap(env.reset)(jax.random.split(key, count))
     actions = jax.random.uniform(key, (steps, count, env.action_size), minval=-1, maxval=1)
-    return jax.jit(
+    run = jax.jit(
         lambda s: jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), s, actions)[0]
-    )(states)
+    )
+    return locked_call(run, states)
 
 
 def main(argv=None):

@@ -19,22 +19,33 @@ import time
 import jax
 import jax.numpy as jnp
 
-from benchmarks.common import header, median_time, table, timed_compile, write_json
+from benchmarks.common import (
+    exclusive,
+    header,
+    locked_call,
+    median_time,
+    parse_overrides,
+    table,
+    timed_compile,
+    write_json,
+)
 from benchmarks.floor import env_step_seconds, learner_step_seconds, random_buffer
 from cemrl_jax import Config, make_trainer, replay
 from cemrl_jax import cem as cem_lib
 from cemrl_jax import train as train_lib
-from cemrl_jax.networks import make_actor, make_critic
+from cemrl_jax.envs import env_from_config, observation_size
+from cemrl_jax.networks import make_critic
 from cemrl_jax.td3 import make_td3
 
 
 def learning_state(trainer, config: Config, key, num_seeds: int):
     """A state `num_seeds` wide, learning on, full buffer, actor_steps of a 1000-step task."""
     env = trainer.env
+    obs_size = observation_size(env)
 
     def one(k):
         state = trainer.init(k)
-        buffer = random_buffer(k, config, env.observation_size, env.action_size)
+        buffer = random_buffer(k, config, obs_size, env.action_size)
         return state.replace(
             replay=buffer,
             total_steps=jnp.int32(config.start_steps + 1),
@@ -42,7 +53,7 @@ def learning_state(trainer, config: Config, key, num_seeds: int):
         )
 
     keys = jax.random.split(key, num_seeds)
-    return jax.jit(jax.vmap(one))(keys)
+    return locked_call(jax.jit(jax.vmap(one)), keys)
 
 
 def end_to_end(config: Config, num_seeds: int, generations: int) -> dict:
@@ -58,13 +69,14 @@ def end_to_end(config: Config, num_seeds: int, generations: int) -> dict:
     state = learning_state(trainer, config, jax.random.key(0), num_seeds)
     step_jit = jax.jit(step, donate_argnums=0)
     compiled, compile_s = timed_compile(step_jit, state)
-    state, _ = compiled(state)  # warm-up
-    jax.block_until_ready(state)
-    start = time.perf_counter()
-    for _ in range(generations):
-        state, metrics = compiled(state)
-    jax.block_until_ready(state)
-    gen_s = (time.perf_counter() - start) / generations
+    with exclusive():
+        state, _ = compiled(state)  # warm-up
+        jax.block_until_ready(state)
+        start = time.perf_counter()
+        for _ in range(generations):
+            state, metrics = compiled(state)
+        jax.block_until_ready(state)
+        gen_s = (time.perf_counter() - start) / generations
     counted = float(metrics["env_steps"].mean() - metrics["eval_env_steps"].mean())
     return {
         "compile_s": compile_s,
@@ -75,19 +87,19 @@ def end_to_end(config: Config, num_seeds: int, generations: int) -> dict:
     }
 
 
-def phases(config: Config) -> dict:
+def phases(config: Config, repeats: int = 3) -> dict:
     """Seconds of each phase of one generation, each jitted alone (one seed)."""
     trainer = make_trainer(config)
     env, actor = trainer.env, trainer.actor
     key = jax.random.key(1)
     state = jax.tree.map(lambda x: x[0], learning_state(trainer, config, key, 1))
     cem = cem_lib.make_cem(config)
-    pop = jax.jit(cem.ask)(key, state.cem)
+    pop = locked_call(jax.jit(cem.ask), key, state.cem)
     out = {}
 
     play = jax.jit(lambda k, p, m: train_lib.play(config, env, actor, k, p, m))
-    out["rollouts_s"] = median_time(play, key, pop, state.cem.mean, repeats=3)
-    pop_eps, _ = play(key, pop, state.cem.mean)
+    out["rollouts_s"] = median_time(play, key, pop, state.cem.mean, repeats=repeats)
+    pop_eps, _ = locked_call(play, key, pop, state.cem.mean)
     add = jax.jit(replay.add)
     out["buffer_add_s"] = median_time(add, state.replay, pop_eps.transitions, pop_eps.mask)
     fitness = pop_eps.episode_return
@@ -115,8 +127,8 @@ def phases(config: Config) -> dict:
                 td3, config, k, learners, c, state.replay, actor_steps
             )
         )
-        out["critic_blocks_s"] = median_time(jax.jit(critic_only), state.critic, repeats=3)
-        out["gradient_phase_s"] = median_time(grad, key, state.critic, repeats=3)
+        out["critic_blocks_s"] = median_time(jax.jit(critic_only), state.critic, repeats=repeats)
+        out["gradient_phase_s"] = median_time(grad, key, state.critic, repeats=repeats)
         out["actor_blocks_s"] = out["gradient_phase_s"] - out["critic_blocks_s"]
     return out
 
@@ -132,9 +144,10 @@ def baseline(config: Config, episode_steps: int = 100, updates: int = 300) -> di
     critic_net = make_critic(config)
     td3 = make_td3(config, actor, critic_net)
     key = jax.random.key(2)
-    obs0, act0 = jnp.zeros((env.observation_size,)), jnp.zeros((env.action_size,))
+    obs_size = observation_size(env)
+    obs0, act0 = jnp.zeros((obs_size,)), jnp.zeros((env.action_size,))
     params = actor.init(key, obs0)
-    buffer = random_buffer(key, config, env.observation_size, env.action_size)
+    buffer = random_buffer(key, config, obs_size, env.action_size)
     critic = td3.init_critic(critic_net.init(key, obs0, act0))
     actor_state = td3.init_actor(params)
 
@@ -142,29 +155,32 @@ def baseline(config: Config, episode_steps: int = 100, updates: int = 300) -> di
     policy = jax.jit(actor.apply)
     s = reset(key)
     jax.block_until_ready(step(s, policy(params, s.obs)))
-    start = time.perf_counter()
-    for _ in range(episode_steps):
-        s = step(s, policy(params, s.obs))
-    jax.block_until_ready(s.obs)
-    env_call_s = (time.perf_counter() - start) / episode_steps
-
     sample = jax.jit(replay.sample, static_argnums=2)
     upd_c = jax.jit(td3.update_critic)
     upd_a = jax.jit(td3.update_actor)
     batch = sample(key, buffer, config.batch_size)
-    jax.block_until_ready((upd_c(key, critic, params, batch), upd_a(actor_state, critic.params, batch)))
-    start = time.perf_counter()
-    for i in range(updates):
-        k = jax.random.fold_in(key, i)
-        critic, _ = upd_c(k, critic, params, sample(k, buffer, config.batch_size))
-    jax.block_until_ready(critic)
-    critic_call_s = (time.perf_counter() - start) / updates
-    start = time.perf_counter()
-    for i in range(updates):
-        k = jax.random.fold_in(key, i)
-        actor_state, _ = upd_a(actor_state, critic.params, sample(k, buffer, config.batch_size))
-    jax.block_until_ready(actor_state)
-    actor_call_s = (time.perf_counter() - start) / updates
+    jax.block_until_ready(
+        (upd_c(key, critic, params, batch), upd_a(actor_state, critic.params, batch))
+    )
+    with exclusive():
+        start = time.perf_counter()
+        for _ in range(episode_steps):
+            s = step(s, policy(params, s.obs))
+        jax.block_until_ready(s.obs)
+        env_call_s = (time.perf_counter() - start) / episode_steps
+
+        start = time.perf_counter()
+        for i in range(updates):
+            k = jax.random.fold_in(key, i)
+            critic, _ = upd_c(k, critic, params, sample(k, buffer, config.batch_size))
+        jax.block_until_ready(critic)
+        critic_call_s = (time.perf_counter() - start) / updates
+        start = time.perf_counter()
+        for i in range(updates):
+            k = jax.random.fold_in(key, i)
+            actor_state, _ = upd_a(actor_state, critic.params, sample(k, buffer, config.batch_size))
+        jax.block_until_ready(actor_state)
+        actor_call_s = (time.perf_counter() - start) / updates
 
     actor_steps = config.pop_size * config.episode_length
     gen_s = (
@@ -180,20 +196,6 @@ def baseline(config: Config, episode_steps: int = 100, updates: int = 300) -> di
     }
 
 
-def parse_overrides(pairs) -> dict:
-    """`["episode_length=100", "actor_hidden=[64,64]"]` -> typed Config overrides."""
-    import ast
-
-    out = {}
-    for pair in pairs:
-        key, _, value = pair.partition("=")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
-    return out
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", default="ant,halfcheetah,hopper")
@@ -201,6 +203,7 @@ def main(argv=None):
     parser.add_argument("--seeds", default="1,10")
     parser.add_argument("--pops", default="10", help="population sizes; >10 = scaling rows")
     parser.add_argument("--generations", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3, help="timed calls per phase")
     parser.add_argument("--loop-unroll", type=int, default=1)
     parser.add_argument("--no-phases", action="store_true")
     parser.add_argument("--no-baseline", action="store_true")
@@ -212,10 +215,9 @@ def main(argv=None):
     rows, phase_rows, base_rows = [], [], []
     for name in args.envs.split(","):
         config = Config(env=name, backend=args.backend, loop_unroll=args.loop_unroll, **overrides)
-        env_s = env_step_seconds(name, args.backend, config.pop_size + config.num_eval_episodes)
-        critic_s, actor_s, _ = learner_step_seconds(
-            config, *(lambda e: (e.observation_size, e.action_size))(make_trainer(config).env)
-        )
+        env = env_from_config(config)
+        env_s = env_step_seconds(env, config.pop_size + config.num_eval_episodes)
+        critic_s, actor_s, _ = learner_step_seconds(config, observation_size(env), env.action_size)
         actor_steps = config.pop_size * config.episode_length
         floor = {
             "rollouts_s": config.episode_length * env_s,
@@ -229,7 +231,7 @@ def main(argv=None):
                          "gen_floor_s": floor_gen, "x_floor": r["gen_s"] / floor_gen})
             print(rows[-1], flush=True)
         if not args.no_phases:
-            p = phases(config)
+            p = phases(config, args.repeats)
             row = {"env": name, "pop": config.pop_size}
             for k, v in p.items():
                 row[k] = v
@@ -241,7 +243,7 @@ def main(argv=None):
             if pop == config.pop_size:
                 continue
             big = config.replace(pop_size=pop, num_elites=pop // 2)
-            p = phases(big.replace(num_learners=0, algo="cem"))
+            p = phases(big.replace(num_learners=0, algo="cem"), args.repeats)
             phase_rows.append({"env": name, "pop": pop, **p})
             print(phase_rows[-1], flush=True)
         if not args.no_baseline:

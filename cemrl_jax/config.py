@@ -28,6 +28,11 @@ class Config:
     episode_length: int = 1000  # time limit of one episode (truncation is stored as not-done)
     total_steps: int = 1_000_000  # budget of counted env steps; the crossing generation completes
     start_steps: int = 10_000  # gradient steps start once counted steps > start_steps (strict)
+    # MJX constraint solver (0 = as Brax loads the env). Fewer iterations trade physics fidelity
+    # for speed: benchmarks/mjx_solver.py measures both. Ant/humanoid load with 1 and 4 on mjx;
+    # halfcheetah/hopper/walker2d with their XML's 4 and 50.
+    solver_iterations: int = 0  # Newton iterations per physics step (opt.iterations)
+    solver_ls_iterations: int = 0  # line-search iterations per Newton iteration (opt.ls_iterations)
     # --- CEM ----------------------------------------------------------------------------------
     pop_size: int = 10  # individuals sampled per generation
     num_learners: int = 5  # the first num_learners individuals take TD3 gradient steps
@@ -58,13 +63,15 @@ class Config:
     num_eval_episodes: int = 10  # deterministic episodes of the mean actor, each generation
     max_generations: int = 0  # size of the metrics log of train(); 0 = the worst case bound
     # --- speed (never changes results) ---------------------------------------------------------
-    loop_unroll: int = 1  # gradient steps per while-loop iteration (masked tail; exact)
+    loop_unroll: int = 8  # gradient steps per while-loop iteration (masked tail: the same steps)
+    flat_optimizer: bool = False  # Adam over one flat vector (optax.flatten): fewer kernels
     # --- variants of the paper's appendices (all off in its main runs) ---------------------------
     importance_mixing: bool = False  # reuse previous CEM-only samples (Appendix B, Algorithm 2)
     action_noise: bool = False  # each learner also plays one noisy episode (Appendix C, n_noisy)
     action_noise_std: float = 0.1  # Gaussian action noise std (action_noise; td3/multi_td3 explore)
     # --- td3 / multi_td3 baselines (reference distributed.py; num_learners = multi_td3's actors) --
     policy_delay: int = 2  # actor and target updates once every policy_delay critic steps
+    eval_every: int = 5000  # counted steps between evaluations of the actors; 0 = every round
     # --- erl (Khadka & Tumer 2018; defaults of their code, see cemrl_jax/algos/erl.py) -----------
     erl_elite_fraction: float = 0.1  # elites = max(1, int(fraction * pop_size))
     erl_tournament_size: int = 3  # tournament selection among this many random individuals
@@ -229,6 +236,13 @@ def _check_values(c: Config) -> None:
     _require(c.episode_length >= 1, f"episode_length={c.episode_length} must be >= 1")
     _require(c.total_steps >= 1, f"total_steps={c.total_steps} must be >= 1")
     _require(c.start_steps >= 0, f"start_steps={c.start_steps} must be >= 0")
+    for name in ("solver_iterations", "solver_ls_iterations"):
+        value = getattr(c, name)
+        _require(value >= 0, f"{name}={value} must be >= 0 (0 = as Brax loads the env)")
+    _require(
+        c.backend == "mjx" or (c.solver_iterations == 0 and c.solver_ls_iterations == 0),
+        f"solver_iterations/solver_ls_iterations apply to backend=mjx only (backend={c.backend!r})",
+    )
     _require(c.pop_size >= 2, f"pop_size={c.pop_size} must be >= 2")
     _require(
         not c.antithetic or c.pop_size % 2 == 0,
@@ -276,6 +290,7 @@ def _check_values(c: Config) -> None:
     _require(c.num_eval_episodes >= 1, f"num_eval_episodes={c.num_eval_episodes} must be >= 1")
     _require(c.max_generations >= 0, f"max_generations={c.max_generations} must be >= 0")
     _require(c.loop_unroll >= 1, f"loop_unroll={c.loop_unroll} must be >= 1")
+    _require(c.eval_every >= 0, f"eval_every={c.eval_every} must be >= 0 (0 = every round)")
     _check_variants(c)
     # Imported here: envs imports brax, and only this check needs it.
     from cemrl_jax.envs import check_env

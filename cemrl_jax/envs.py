@@ -106,9 +106,32 @@ def observation_size(env: Env) -> int:
     return int(jax.eval_shape(env.reset, jax.random.key(0)).obs.shape[-1])
 
 
-def make_env(name: str, backend: str = "mjx") -> Env:
-    """The raw environment `name` (a toy environment ignores `backend`)."""
+def make_env(
+    name: str, backend: str = "mjx", solver_iterations: int = 0, solver_ls_iterations: int = 0
+) -> Env:
+    """The raw environment `name` (a toy environment ignores `backend` and the solver).
+
+    `solver_iterations` / `solver_ls_iterations` > 0 replace the MJX solver's iteration limits
+    (`sys.opt.iterations` / `sys.opt.ls_iterations`); 0 keeps what Brax loads.
+    """
     check_env(name, backend)
     if name in TOY_ENVS:
         return TOY_ENVS[name]()
-    return brax_envs.get_environment(name, backend=backend)
+    env = brax_envs.get_environment(name, backend=backend)
+    options = {}
+    if solver_iterations:
+        options["opt.iterations"] = solver_iterations
+    if solver_ls_iterations:
+        options["opt.ls_iterations"] = solver_ls_iterations
+    if options:
+        if backend != "mjx":
+            raise ValueError("solver_iterations/solver_ls_iterations apply to backend=mjx only")
+        env.sys = env.sys.tree_replace(options)
+    return env
+
+
+def env_from_config(config) -> Env:
+    """The environment of a run: `config.env` on `config.backend` with its solver settings."""
+    return make_env(
+        config.env, config.backend, config.solver_iterations, config.solver_ls_iterations
+    )

@@ -110,6 +110,8 @@ class MetricsLogger:
                     continue
                 if not math.isfinite(float(value)):
                     continue  # TensorBoard cannot draw it (metrics.csv keeps it)
+                if name.startswith("eval_") and not float(row.get("evaluated", 1)):
+                    continue  # a baseline's repeated latest evaluation: drawn once already
                 at = int(row.get("eval_env_steps", step)) if name.startswith("eval_") else step
                 writer.add_scalar(name, float(value), at)
         if self._wandb is not None:  # one W&B step per generation, seeds as key prefixes

@@ -81,6 +81,7 @@ def rollout_batch(
     batch_params: Params,
     episode_length: int,
     step_inputs: Any = None,
+    active: jax.Array | None = None,
 ) -> Episode:
     """`jax.vmap(rollout)` over a batch of policies that stops once every episode has ended.
 
@@ -92,6 +93,8 @@ def rollout_batch(
     Args:
       keys: [batch] reset keys. batch_params: every leaf [batch, ...].
       step_inputs: optional pytree with leaves [batch, episode_length, ...] (see `rollout`).
+      active: optional [batch] bool; an inactive episode is over before it starts (length 0,
+        return 0, nothing valid) and never keeps the loop running. None: all active.
     Returns:
       An `Episode` whose leaves have a leading [batch] axis.
     """
@@ -136,7 +139,8 @@ def rollout_batch(
         mask = mask.at[t].set(alive)
         return t + 1, next_states, alive & (next_states.done == 0), outputs, mask
 
-    init = (jnp.int32(0), states, jnp.ones((batch,), bool), outputs, mask)
+    alive = jnp.ones((batch,), bool) if active is None else active.astype(bool)
+    init = (jnp.int32(0), states, alive, outputs, mask)
     _, _, _, outputs, mask = jax.lax.while_loop(running, body, init)
     transitions = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), outputs)  # [batch, T, ...]
     mask = mask.T  # [batch, episode_length]

@@ -6,7 +6,8 @@ Critic step (shared critic, learner i's actor as sampled, *not* a target actor):
     L_Q = sum_j mean((Q_j(s, a) - y)^2)                then Polyak: Q' <- tau Q + (1 - tau) Q'
 Actor step (against a fixed critic, no policy delay):
     L_pi = -mean Q_1(s, pi(s))
-DDPG variant (`twin_critic=False`): one critic, no target noise, y = r + discount (1-d) Q'(s', pi_i(s')).
+DDPG variant (`twin_critic=False`): one critic, no target noise,
+    y = r + discount (1-d) Q'(s', pi_i(s')).
 
 Everything here acts on one learner; `train.py` owns the vmap over learners.
 """
@@ -52,6 +53,8 @@ class TD3(NamedTuple):
 def make_td3(config: Config, actor: Actor, critic: Critic) -> TD3:
     critic_opt = optax.adam(config.critic_lr)
     actor_opt = optax.adam(config.actor_lr)
+    if config.flat_optimizer:  # the same elementwise Adam over one concatenated vector
+        critic_opt, actor_opt = optax.flatten(critic_opt), optax.flatten(actor_opt)
     max_action = actor.max_action
 
     def critic_loss(critic_params, target_params, actor_params, batch: Transition, key):
@@ -72,7 +75,9 @@ def make_td3(config: Config, actor: Actor, critic: Critic) -> TD3:
 
     def init_critic(critic_params) -> CriticState:
         return CriticState(
-            params=critic_params, target_params=critic_params, opt_state=critic_opt.init(critic_params)
+            params=critic_params,
+            target_params=critic_params,
+            opt_state=critic_opt.init(critic_params),
         )
 
     def init_actor(actor_params) -> ActorState:
@@ -90,6 +95,7 @@ def make_td3(config: Config, actor: Actor, critic: Critic) -> TD3:
     def update_actor(state: ActorState, critic_params, batch: Transition):
         loss, grads = jax.value_and_grad(actor_loss)(state.params, critic_params, batch)
         updates, opt_state = actor_opt.update(grads, state.opt_state, state.params)
-        return ActorState(params=optax.apply_updates(state.params, updates), opt_state=opt_state), loss
+        params = optax.apply_updates(state.params, updates)
+        return ActorState(params=params, opt_state=opt_state), loss
 
     return TD3(critic_loss, actor_loss, init_critic, init_actor, update_critic, update_actor)

@@ -41,7 +41,7 @@ from cemrl_jax import cem as cem_lib
 from cemrl_jax import guards, replay
 from cemrl_jax import importance_mixing as mixing_lib
 from cemrl_jax.config import Config
-from cemrl_jax.envs import make_env, observation_size
+from cemrl_jax.envs import env_from_config, observation_size
 from cemrl_jax.memory import check_fits
 from cemrl_jax.networks import Actor, make_actor, make_critic
 from cemrl_jax.rollout import Episode, rollout_batch
@@ -271,7 +271,7 @@ def make_trainer(config: Config) -> Trainer:
 
 def make_cem_rl_trainer(config: Config) -> Trainer:
     """CEM-TD3 (the paper's CEM-RL), CEM-DDPG and plain CEM, as one generation step."""
-    env = make_env(config.env, config.backend)
+    env = env_from_config(config)
     obs_size, action_size = observation_size(env), env.action_size  # no eager reset
     check_fits(config, obs_size, action_size)  # fail before compiling, not with an OOM
     actor = make_actor(config, action_size)

@@ -26,7 +26,7 @@ with contextlib.redirect_stdout(io.StringIO()):  # mujoco prints "Failed to impo
     import numpy as np
 
     from cemrl_jax.checkpoint import load_policy
-    from cemrl_jax.envs import TOY_ENVS, make_env
+    from cemrl_jax.envs import TOY_ENVS, make_env, observation_size
     from cemrl_jax.networks import Actor
     from cemrl_jax.rollout import rollout
 
@@ -108,8 +108,10 @@ def evaluate(args: argparse.Namespace) -> int:
     episode_length = args.episode_length or info["episode_length"]
     if args.episodes < 1:
         raise ValueError(f"--episodes={args.episodes} must be >= 1")
-    env = make_env(env_name, backend)
-    params, info = load_policy(policy_dir, args.seed, env.observation_size, env.action_size)
+    env = make_env(  # the physics the policy was trained on
+        env_name, backend, info.get("solver_iterations", 0), info.get("solver_ls_iterations", 0)
+    )
+    params, info = load_policy(policy_dir, args.seed, observation_size(env), env.action_size)
     seed = info["seeds"][0] if args.seed is None else args.seed
     spec = info["actor"]
     actor = Actor(

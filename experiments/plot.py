@@ -68,6 +68,8 @@ def load_curves(runs: list[Path], by: list[str], y: str):
         label = ", ".join(str(config.get(k)) if k == "algo" else f"{k}={config.get(k)}" for k in by)
         for seed in np.unique(metrics["seed"]):
             rows = metrics["seed"] == seed
+            if "evaluated" in metrics:  # the baselines repeat their latest evaluation between
+                rows &= metrics["evaluated"] != 0
             x, values = metrics[x_name][rows], metrics[y][rows]
             order = np.argsort(x, kind="stable")
             if len(x):

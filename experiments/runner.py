@@ -35,7 +35,7 @@ import yaml
 import cemrl_jax
 from cemrl_jax.checkpoint import Checkpointer, save_policy
 from cemrl_jax.config import Config
-from cemrl_jax.envs import TOY_ENVS
+from cemrl_jax.envs import TOY_ENVS, observation_size
 from cemrl_jax.logger import MetricsLogger, order_columns
 from cemrl_jax.memory import check_fits
 from cemrl_jax.train import make_trainer
@@ -349,8 +349,9 @@ class Runner:
             raise ValueError(f"total_steps={config.total_steps} must be < 2**31 (int32 counters)")
         self.trainer = make_trainer(config)  # builds the environment; checks one seed fits
         self.env = self.trainer.env
+        self.obs_size = observation_size(self.env)  # traced: no eager reset
         self.need = check_fits(
-            config, self.env.observation_size, self.env.action_size, options.num_seeds
+            config, self.obs_size, self.env.action_size, options.num_seeds
         )
         self._announce()
         self.keys = jax.vmap(jax.random.key)(jnp.asarray(self.seeds, dtype=jnp.uint32))
@@ -427,7 +428,7 @@ class Runner:
             )
         seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}..{seeds[-1]}"
         log.info(
-            f"{config.algo} on {config.env} ({env.backend}, obs {env.observation_size}, action "
+            f"{config.algo} on {config.env} ({env.backend}, obs {self.obs_size}, action "
             f"{env.action_size}) | {seed_text} | {config.total_steps:,} steps | "
             f"{device.device_kind} | ~{self.need / 2**30:.2f} GiB | {self.run_dir}"
         )
@@ -621,7 +622,9 @@ class Runner:
             "env": config.env,
             "backend": config.backend,
             "episode_length": config.episode_length,
-            "obs_size": int(env.observation_size),
+            "solver_iterations": config.solver_iterations,
+            "solver_ls_iterations": config.solver_ls_iterations,
+            "obs_size": int(self.obs_size),
             "action_size": int(env.action_size),
             "actor": {
                 "hidden": list(actor.hidden),

@@ -46,7 +46,27 @@ TINY = dict(
     batch_size=16,
     buffer_size=1_000,
     num_eval_episodes=2,
+    loop_unroll=1,  # compiles faster; test_unroll.py checks that unrolling changes nothing
 )
+
+# The same kind of tiny run from the command line (tests of experiments.run and of resume=).
+CLI_TINY_ARGS = [
+    "env=toy_terminating",
+    "episode_length=20",
+    "actor_hidden=[16]",
+    "critic_hidden=[32,32]",
+    "pop_size=4",
+    "num_learners=2",
+    "num_elites=2",
+    "batch_size=16",
+    "buffer_size=2000",
+    "start_steps=40",
+    "num_eval_episodes=2",
+    "num_seeds=2",
+    "total_steps=3000",
+    "checkpoint_every=5",
+    "loop_unroll=1",
+]
 
 
 def tiny_config(**overrides) -> Config:

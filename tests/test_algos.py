@@ -20,6 +20,7 @@ BASE = dict(
     batch_size=32,
     buffer_size=4_000,
     num_eval_episodes=5,
+    loop_unroll=1,  # compiles faster; test_unroll.py checks that unrolling changes nothing
 )
 # Tiny budgets that solve `toy` (optimum ~17.6; an untrained actor scores 2.9 on average, 8.9 at
 # the 99th percentile, 11.5 at most over 2000 random initialisations; doing nothing scores 4.7).
@@ -30,8 +31,8 @@ CASES = {
     "cem": dict(
         total_steps=40_000, actor_hidden=(4,), sigma_init=3e-2, damp_init=3e-2, damp_final=1e-2
     ),
-    "td3": dict(total_steps=1_500),
-    "multi_td3": dict(total_steps=1_500, num_learners=3),
+    "td3": dict(total_steps=1_500, eval_every=70),  # rounds of 20 steps: every 4th evaluates
+    "multi_td3": dict(total_steps=1_500, num_learners=3, eval_every=0),  # every round
     "erl": dict(total_steps=4_000),
 }
 SOLVED = 12.0  # mean final evaluation return over the seeds
@@ -64,6 +65,31 @@ def rows(metrics, seed, name):
     return metrics[name][seed][metrics["valid"][seed]]
 
 
+def _eval_schedule(config, before):
+    """NumPy model of the baselines' evaluations: the steps of the latest one, row by row."""
+    latest, next_eval, out = 0, 0, []
+    for steps in before:
+        if steps >= next_eval:
+            latest, next_eval = steps, steps + config.eval_every
+        out.append(latest)
+    return np.array(out)
+
+
+def test_baselines_evaluate_only_when_due(run):
+    config, _, m = run
+    if "evaluated" not in m:
+        return
+    for seed in range(NUM_SEEDS):
+        before = np.concatenate([[0], rows(m, seed, "env_steps")[:-1]])
+        evaluated = rows(m, seed, "evaluated").astype(bool)
+        np.testing.assert_array_equal(evaluated, _eval_schedule(config, before) == before)
+        if config.eval_every:
+            assert 0 < evaluated.sum() < len(evaluated)
+        returns = rows(m, seed, "eval_return")  # carried over between evaluations
+        carried = ~evaluated[1:]
+        np.testing.assert_array_equal(returns[1:][carried], returns[:-1][carried])
+
+
 def test_learns_toy(run):
     config, _, m = run
     first = np.mean([rows(m, s, "eval_return")[0] for s in range(NUM_SEEDS)])
@@ -80,8 +106,11 @@ def test_trainer_contract(run):
         assert int(state.generation[seed]) == num_rows
         assert int(state.total_steps[seed]) == env_steps[-1] >= config.total_steps
         np.testing.assert_array_equal(rows(m, seed, "generation"), np.arange(1, num_rows + 1))
-        # The policy evaluated in a row is the one formed before that row's counted steps.
-        np.testing.assert_array_equal(eval_steps, np.concatenate([[0], env_steps[:-1]]))
+        # The policy evaluated in a row is the one formed before that row's counted steps; the
+        # baselines evaluate once eval_every steps have passed since their last evaluation.
+        before = np.concatenate([[0], env_steps[:-1]])
+        expected = _eval_schedule(config, before) if "evaluated" in m else before
+        np.testing.assert_array_equal(eval_steps, expected)
         # `toy` never terminates: a step plays `episodes_per_generation` full, counted episodes.
         steps = np.diff(np.concatenate([[0], env_steps]))
         assert (steps == config.episodes_per_generation * config.episode_length).all()
@@ -102,7 +131,8 @@ def test_baseline_specifics(run):
         assert jax.tree.leaves(state.actors.params)[0].shape[:2] == (NUM_SEEDS, num_actors)
         for seed in range(NUM_SEEDS):  # uniformly random actions until start_steps
             random_phase = rows(m, seed, "random_phase")
-            expected = rows(m, seed, "eval_env_steps") < config.start_steps
+            before = np.concatenate([[0], rows(m, seed, "env_steps")[:-1]])
+            expected = before < config.start_steps
             np.testing.assert_array_equal(random_phase, expected)
             critic_steps = rows(m, seed, "critic_steps")  # as many iterations as steps, per actor
             assert (critic_steps == num_actors * num_actors * config.episode_length).all()

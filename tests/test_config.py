@@ -113,6 +113,10 @@ INVALID = [
     ({"buffer_size": 50, "batch_size": 100}, "buffer_size"),
     ({"num_eval_episodes": 0}, "num_eval_episodes"),
     ({"max_generations": -1}, "max_generations"),
+    ({"loop_unroll": 0}, "loop_unroll"),
+    ({"solver_iterations": -1}, "solver_iterations"),
+    ({"solver_ls_iterations": -2}, "solver_ls_iterations"),
+    ({"solver_ls_iterations": 10, "env": "hopper", "backend": "positional"}, "solver_"),
     # wrong types
     ({"pop_size": "10"}, "pop_size"),
     ({"pop_size": 10.0}, "pop_size"),

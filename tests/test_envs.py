@@ -37,6 +37,18 @@ def test_observation_size_is_traced_not_run():
         assert observation_size(env) == env.observation_size == 2
 
 
+def test_solver_options_replace_brax_s_iteration_limits():
+    """hopper loads MuJoCo's XML solver limits (4, 50); the options replace them, 0 keeps them."""
+    from cemrl_jax.envs import env_from_config
+
+    loaded = make_env("hopper", "mjx").sys.opt
+    assert (int(loaded.iterations), int(loaded.ls_iterations)) == (4, 50)
+    opt = env_from_config(tiny_config(env="hopper", solver_ls_iterations=10)).sys.opt
+    assert (int(opt.iterations), int(opt.ls_iterations)) == (4, 10)
+    opt = make_env("hopper", "mjx", solver_iterations=1, solver_ls_iterations=4).sys.opt
+    assert (int(opt.iterations), int(opt.ls_iterations)) == (1, 4)
+
+
 @pytest.mark.slow
 def test_hopper_on_mjx_through_rollout():
     """Brax hopper on MJX, a 3-step episode of a tiny actor (compiling MJX dominates)."""

@@ -19,28 +19,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import yaml
+from conftest import CLI_TINY_ARGS
 
 from cemrl_jax import Config, make_trainer
 from cemrl_jax.checkpoint import Checkpointer
 
 # Two vmapped seeds on the terminating toy task: episodes end early, so the seeds cross the budget
 # at different generations and the runner must freeze the first one while the other finishes.
-TINY_ARGS = [
-    "env=toy_terminating",
-    "episode_length=20",
-    "actor_hidden=[16]",
-    "critic_hidden=[32,32]",
-    "pop_size=4",
-    "num_learners=2",
-    "num_elites=2",
-    "batch_size=16",
-    "buffer_size=2000",
-    "start_steps=40",
-    "num_eval_episodes=2",
-    "num_seeds=2",
-    "total_steps=3000",
-    "checkpoint_every=5",
-]
+TINY_ARGS = CLI_TINY_ARGS
 TIMEOUT = 900
 
 

@@ -187,6 +187,29 @@ def test_rollout_batch_equals_vmapped_rollouts_and_stops_early(runaway_episodes)
     assert_batch_equals_rollouts(batch, singles)
 
 
+def test_inactive_episodes_are_empty_and_do_not_keep_the_loop_running(runaway_episodes):
+    env, keys, singles = runaway_episodes
+    params = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(keys), *jnp.shape(x))), RUNAWAY)
+    lengths = np.asarray(singles.length)
+    active = jnp.asarray(lengths < lengths.max())  # the longest episodes sit out
+    batch = jax.jit(lambda k, p, a: rollout_batch(k, env, linear_policy, p, LENGTH, active=a))(
+        keys, params, active
+    )
+    on = np.asarray(active)
+    assert on.any() and not on.all()
+    np.testing.assert_array_equal(np.asarray(batch.length), np.where(on, lengths, 0))
+    assert not np.asarray(batch.mask)[~on].any()
+    np.testing.assert_array_equal(np.asarray(batch.episode_return)[~on], 0.0)
+    # The loop ran only as long as the longest active episode: later slots were never written.
+    last = int(lengths[on].max())
+    np.testing.assert_array_equal(np.asarray(batch.transitions.obs)[:, last:], 0.0)
+    for i in np.flatnonzero(on):  # the active ones are exactly their own episodes
+        n = lengths[i]
+        np.testing.assert_array_equal(
+            np.asarray(batch.transitions.obs)[i, :n], np.asarray(singles.transitions.obs)[i, :n]
+        )
+
+
 def test_rollout_batch_with_an_actor_and_step_inputs(actor_setup):
     env, actor, params, _ = actor_setup
     keys = jax.random.split(jax.random.key(8), 6)

@@ -6,7 +6,7 @@ allows it, and `make_train` / the caller vmap over seeds.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -16,12 +16,34 @@ from flax import struct
 
 from cemrl_jax import replay
 from cemrl_jax.config import Config
-from cemrl_jax.networks import Actor
+from cemrl_jax.envs import env_from_config, observation_size
+from cemrl_jax.memory import check_fits
+from cemrl_jax.networks import Actor, Critic, make_actor, make_critic
 from cemrl_jax.rollout import Episode, rollout_batch
-from cemrl_jax.td3 import TD3, ActorState, CriticState
+from cemrl_jax.td3 import TD3, ActorState, CriticState, make_td3
 from cemrl_jax.train import fori_loop
 
 Params = Any
+
+
+class Setup(NamedTuple):
+    """What a baseline's trainer is built from."""
+
+    env: Env
+    obs_size: int
+    action_size: int
+    actor: Actor
+    critic: Critic
+    td3: TD3  # DDPG losses where config.twin_critic is False (erl)
+
+
+def setup(config: Config) -> Setup:
+    """The environment, networks and TD3 steps of a run; the memory check runs first."""
+    env = env_from_config(config)
+    obs_size, action_size = observation_size(env), env.action_size
+    check_fits(config, obs_size, action_size)
+    actor, critic = make_actor(config, action_size), make_critic(config)
+    return Setup(env, obs_size, action_size, actor, critic, make_td3(config, actor, critic))
 
 
 @struct.dataclass
@@ -38,6 +60,7 @@ def play(
     params: Params,
     noise: jax.Array,
     random: jax.Array | None = None,
+    active: jax.Array | None = None,
 ) -> Episode:
     """B episodes in one batch (`rollout_batch`); each action is clip(pi(s) + noise_t, -max, max).
 
@@ -46,6 +69,7 @@ def play(
       noise: [B, episode_length, action_size] additive action noise (zeros: deterministic).
       random: [B] bool: play uniformly random actions in [-max, max] instead (start steps);
         None: never.
+      active: [B] bool: episodes to play; the others are empty (see `rollout_batch`).
     Returns:
       `Episode`, every leaf [B, ...]; the actions stored are the ones played.
     """
@@ -67,7 +91,7 @@ def play(
 
     behaviour = _Behaviour(actor=params, random=random)  # every leaf [B, ...]
     keys = jax.random.split(key_reset, num)
-    return rollout_batch(keys, env, policy, behaviour, episode_length, (noise, uniform))
+    return rollout_batch(keys, env, policy, behaviour, episode_length, (noise, uniform), active)
 
 
 def broadcast(tree: Params, num: int) -> Params:

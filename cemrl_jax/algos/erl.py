@@ -51,10 +51,7 @@ from flax import struct
 from cemrl_jax import guards, replay
 from cemrl_jax.algos import common, ga
 from cemrl_jax.config import Config
-from cemrl_jax.envs import make_env
-from cemrl_jax.memory import check_fits
-from cemrl_jax.networks import make_actor, make_critic
-from cemrl_jax.td3 import ActorState, CriticState, make_td3
+from cemrl_jax.td3 import ActorState, CriticState
 from cemrl_jax.train import Trainer
 
 Params = Any
@@ -126,12 +123,7 @@ def evolve(key: jax.Array, config: Config, pop: Params, fitness: jax.Array):
 
 def make_trainer(config: Config) -> Trainer:
     """Pure `init(key)` and `step(state)` (one generation) of ERL, for one seed."""
-    env = make_env(config.env, config.backend)
-    obs_size, action_size = env.observation_size, env.action_size
-    check_fits(config, obs_size, action_size)
-    actor = make_actor(config, action_size)
-    critic_net = make_critic(config)
-    td3 = make_td3(config, actor, critic_net)  # twin_critic=False for erl: DDPG losses
+    env, obs_size, action_size, actor, critic_net, td3 = common.setup(config)  # DDPG losses
     pop_size, num_evals = config.pop_size, config.erl_num_evals
     num_eval, length = config.num_eval_episodes, config.episode_length
     num_pop_episodes = pop_size * num_evals

@@ -23,13 +23,18 @@ batch; the training is sequential, as in the reference: the actors share the cri
 actor's iterations interleave critic and actor steps, so actor i+1 needs the critic as actor i
 left it (a `lax.scan` over actors, a `fori_loop` over iterations; A*n critic steps a round).
 
-Evaluation: the reference evaluates every actor over 10 episodes whenever 5,000 counted steps
-have passed since its last evaluation. We evaluate every round (the episodes ride in the same
-batch, so this costs no sequential time) the actors as they are at the start of the round, i.e.
-after the previous round's training, and log them against `eval_env_steps` = the counted steps
-before the round; a reader keeps the rows that cross a 5,000-step boundary to get the reference's
-grid. `eval_return` is the mean over actors of each actor's mean return (the reference's
-"average_score"), `eval_return_best` the best actor's ("best_score").
+Evaluation, as in the reference: in the first round and then whenever `eval_every` (5,000)
+counted steps have passed since the last evaluation (checked at the start of a round), every
+actor plays `num_eval_episodes` (10) deterministic episodes, neither counted nor stored. They
+ride in the round's batch, the actors as they are at the start of the round (after the previous
+round's training); in the other rounds those slots are inactive (`rollout_batch(active=...)`),
+so they cost no physics steps: a deterministic actor that stands still survives the whole time
+limit, and evaluating every round would make each round cost `episode_length` steps however short
+its exploration episode. Every row logs the latest evaluation: `eval_return` (the mean over
+actors of each actor's mean return, the reference's "average_score"), `eval_return_best` (the
+best actor's, "best_score"), `eval_env_steps` (the counted steps before the round that evaluated)
+and `evaluated` (this round did). `policy_params`, what a runner saves, is the best actor of the
+latest evaluation. `eval_every=0` evaluates every round.
 """
 
 from __future__ import annotations
@@ -43,10 +48,7 @@ from flax import struct
 from cemrl_jax import guards, replay
 from cemrl_jax.algos import common
 from cemrl_jax.config import Config
-from cemrl_jax.envs import make_env
-from cemrl_jax.memory import check_fits
-from cemrl_jax.networks import make_actor, make_critic
-from cemrl_jax.td3 import ActorState, CriticState, make_td3
+from cemrl_jax.td3 import ActorState, CriticState
 from cemrl_jax.train import Trainer
 
 Params = Any
@@ -58,7 +60,10 @@ class MultiTD3State:
     target_actors: Params  # every leaf [num_actors, ...]
     critic: CriticState  # shared twin critic, its target and its Adam
     replay: replay.ReplayState
-    policy_params: Params  # the actor to deploy: the latest one that evaluated best
+    policy_params: Params  # the actor to deploy: the best one of the latest evaluation
+    eval_returns: jax.Array  # [num_actors, num_eval] returns of the latest evaluation
+    eval_steps: jax.Array  # [] int32 counted steps before the round that evaluated last
+    next_eval: jax.Array  # [] int32 an evaluation is due once total_steps >= next_eval
     key: jax.Array
     total_steps: jax.Array  # [] int32 counted env steps so far
     generation: jax.Array  # [] int32 rounds completed
@@ -70,12 +75,7 @@ def num_actors(config: Config) -> int:
 
 def make_trainer(config: Config) -> Trainer:
     """Pure `init(key)` and `step(state)` (one round) of TD3 / multi-actor TD3, for one seed."""
-    env = make_env(config.env, config.backend)
-    obs_size, action_size = env.observation_size, env.action_size
-    check_fits(config, obs_size, action_size)
-    actor = make_actor(config, action_size)
-    critic_net = make_critic(config)
-    td3 = make_td3(config, actor, critic_net)
+    env, obs_size, action_size, actor, critic_net, td3 = common.setup(config)
     num, num_eval, length = num_actors(config), config.num_eval_episodes, config.episode_length
 
     def init(key: jax.Array) -> MultiTD3State:
@@ -89,13 +89,19 @@ def make_trainer(config: Config) -> Trainer:
             critic=td3.init_critic(critic_net.init(key_critic, dummy_obs, dummy_action)),
             replay=replay.init(config.buffer_size, obs_size, action_size),
             policy_params=common.take(params, 0),
+            eval_returns=jnp.zeros((num, num_eval)),
+            eval_steps=zero,
+            next_eval=zero,
             key=key,
             total_steps=zero,
             generation=zero,
         )
 
-    def play(key, params: Params, random_phase: jax.Array):
-        """[num] exploration episodes and [num * num_eval] evaluation episodes, one batch."""
+    def play(key, params: Params, random_phase: jax.Array, evaluate: jax.Array):
+        """[num] exploration episodes and [num * num_eval] evaluation episodes, one batch.
+
+        The evaluation episodes are played only if `evaluate` ([] bool); else they are empty.
+        """
         key_noise, key_play = jax.random.split(key)
         batch_params = common.concat(
             params, jax.tree.map(lambda x: jnp.repeat(x, num_eval, 0), params)
@@ -105,13 +111,15 @@ def make_trainer(config: Config) -> Trainer:
         random = jnp.concatenate(
             [jnp.broadcast_to(random_phase, (num,)), jnp.zeros((num * num_eval,), bool)]
         )
-        episodes = common.play(key_play, env, actor, length, batch_params, noise, random)
+        active = jnp.concatenate([jnp.ones((num,), bool), jnp.full((num * num_eval,), evaluate)])
+        episodes = common.play(key_play, env, actor, length, batch_params, noise, random, active)
         return common.take(episodes, slice(0, num)), common.take(episodes, slice(num, None))
 
     def step(state: MultiTD3State) -> tuple[MultiTD3State, dict[str, jax.Array]]:
         key, key_play, key_train = jax.random.split(state.key, 3)
         random_phase = state.total_steps < config.start_steps
-        explore, evaluation = play(key_play, state.actors.params, random_phase)
+        evaluate = state.total_steps >= state.next_eval
+        explore, evaluation = play(key_play, state.actors.params, random_phase, evaluate)
         buffer = replay.add(state.replay, explore.transitions, explore.mask)
         counted = explore.length.sum()
 
@@ -127,14 +135,21 @@ def make_trainer(config: Config) -> Trainer:
             state.critic,
             (jax.random.split(key_train, num), state.actors, state.target_actors),
         )
-        returns = evaluation.episode_return.reshape(num, num_eval)  # [num_actors, num_eval]
-        best = jnp.argmax(returns.mean(axis=1))
+        played = evaluation.episode_return.reshape(num, num_eval)  # [num_actors, num_eval]
+        returns = jnp.where(evaluate, played, state.eval_returns)
+        best_params = common.take(actors.params, jnp.argmax(returns.mean(axis=1)))
+        next_eval = state.total_steps + config.eval_every  # ">= 5000 steps since the last"
         new_state = MultiTD3State(
             actors=actors,
             target_actors=targets,
             critic=critic,
             replay=buffer,
-            policy_params=common.take(actors.params, best),
+            policy_params=jax.tree.map(
+                lambda new, old: jnp.where(evaluate, new, old), best_params, state.policy_params
+            ),
+            eval_returns=returns,
+            eval_steps=jnp.where(evaluate, state.total_steps, state.eval_steps),
+            next_eval=jnp.where(evaluate, next_eval, state.next_eval).astype(jnp.int32),
             key=key,
             total_steps=state.total_steps + counted,
             generation=state.generation + 1,
@@ -142,7 +157,8 @@ def make_trainer(config: Config) -> Trainer:
         metrics = {
             "generation": new_state.generation,
             "env_steps": new_state.total_steps,
-            "eval_env_steps": state.total_steps,
+            "eval_env_steps": new_state.eval_steps,
+            "evaluated": evaluate,
             "eval_return": returns.mean(),
             "eval_return_std": returns.std(),
             "eval_return_best": returns.mean(axis=1).max(),

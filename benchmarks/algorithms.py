@@ -1,0 +1,132 @@
+"""Every algorithm on one task through the runner: final mean-actor return and wall-clock each.
+
+Each algorithm is one `python -m experiments.run env=<env> algo=<algo> num_seeds=<n> ...` process
+(the seeds vmapped in one program), so this measures exactly what users run, one after another.
+`--parallel` starts them all at once, but do not expect a gain: processes sharing one GPU take
+turns (time-slicing, no MPS). On 2026-12-13 six hopper runs at once on an H200 each ran at about
+a sixth of its speed alone (CEM: 48k steps in 500 s, TD3: 4.9k). After
+`--deadline` seconds a run still going gets SIGTERM (the runner saves and stops after the current
+generation) and is reported at the steps it reached.
+
+    python -m benchmarks.algorithms --env hopper --seeds 3 --total-steps 200000 --out out/algos
+
+The table: counted steps reached (mean over seeds), final mean-actor return (mean and std over
+seeds: each seed's last evaluation), compile seconds, training seconds, and whether it finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ALGOS = ("cem_td3", "cem_ddpg", "cem", "td3", "multi_td3", "erl")
+
+
+def summarize(run_dir: str) -> dict:
+    """Final per-seed numbers from a run directory's metrics.csv and run.log."""
+    out = {}
+    log = os.path.join(run_dir, "run.log")
+    if os.path.exists(log):
+        text = open(log).read()
+        if m := re.search(r"compiled in ([\d.]+) s", text):
+            out["compile_s"] = float(m.group(1))
+    path = os.path.join(run_dir, "metrics.csv")
+    if not os.path.exists(path):
+        return out
+    last = {}  # seed -> its last row
+    for row in csv.DictReader(open(path)):
+        last[row["seed"]] = row
+    if not last:
+        return out
+    returns = np.array([float(r["eval_return"]) for r in last.values()])
+    out.update(
+        seeds=len(last),
+        steps=float(np.mean([float(r["env_steps"]) for r in last.values()])),
+        generations=int(max(int(r["generation"]) for r in last.values())),
+        return_mean=float(returns.mean()),
+        return_std=float(returns.std()),
+        train_s=float(max(float(r["wall_time"]) for r in last.values())),
+    )
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="hopper")
+    parser.add_argument("--algos", default=",".join(ALGOS))
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--total-steps", type=int, default=200_000)
+    parser.add_argument("--set", nargs="*", default=[], help="more key=value for every run")
+    parser.add_argument("--runs", default="runs/algorithms", help="where the run directories go")
+    parser.add_argument("--parallel", action="store_true")
+    parser.add_argument("--deadline", type=float, default=float("inf"))
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+    env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+    start = time.monotonic()
+    procs, dirs = {}, {}
+    for algo in args.algos.split(","):
+        dirs[algo] = os.path.abspath(os.path.join(args.runs, f"{args.env}-{algo}"))
+        cmd = [sys.executable, "-m", "experiments.run", f"env={args.env}", f"algo={algo}",
+               f"num_seeds={args.seeds}", f"total_steps={args.total_steps}", "progress=false",
+               "tensorboard=false", "checkpoint_every=0", f"hydra.run.dir={dirs[algo]}",
+               *args.set]
+        os.makedirs(dirs[algo], exist_ok=True)
+        out = open(os.path.join(dirs[algo], "stdout.txt"), "w")
+        procs[algo] = (subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT),
+                       time.monotonic())
+        print(f"started {algo}", flush=True)
+        if not args.parallel:
+            _wait(procs[algo][0], start + args.deadline)
+    rows = []
+    for algo, (proc, began) in procs.items():
+        finished = _wait(proc, start + args.deadline)
+        rows.append({"algo": algo, "finished": finished, "exit": proc.returncode,
+                     "process_s": time.monotonic() - began, **summarize(dirs[algo])})
+        print(rows[-1], flush=True)
+    print(f"env={args.env} seeds={args.seeds} total_steps={args.total_steps} "
+          f"parallel={args.parallel} set={' '.join(args.set)}")
+    _print_table(rows)
+    if args.json:
+        json.dump({"rows": rows, "args": vars(args)}, open(args.json, "w"), indent=2,
+                  default=str)
+
+
+def _wait(proc, deadline: float) -> bool:
+    """Waits for `proc` until `deadline`; then SIGTERM (the runner saves), then SIGKILL."""
+    try:
+        proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+        return proc.returncode == 0
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        return False
+
+
+def _print_table(rows) -> None:
+    columns = ["algo", "steps", "return_mean", "return_std", "compile_s", "train_s", "finished"]
+    print("| " + " | ".join(columns) + " |")
+    print("|" + "---|" * len(columns))
+    for r in rows:
+        cells = []
+        for c in columns:
+            v = r.get(c, "")
+            cells.append(f"{v:.1f}" if isinstance(v, float) else str(v))
+        print("| " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,94 @@
+"""Run several benchmarks side by side on one card: parallel compiles, serial timings.
+
+Every job is a `python -m benchmarks.<script> ...` process started at once. They share a lock file
+(`BENCH_LOCK`, see `benchmarks.common.exclusive`): compilation, which needs only the host's cores,
+overlaps, while every execution on the GPU that is timed (or that could disturb a timing) holds
+the lock, so no two measurements share the card. GPU memory is allocated on demand
+(`XLA_PYTHON_CLIENT_PREALLOCATE=false`) so the processes fit together. Each job's output goes to
+`<out>/<name>.txt` and its JSON to `<out>/<name>.json`; after `--deadline` seconds the jobs still
+running are stopped (what they printed so far is kept).
+
+Keep `--max-parallel` small (default 3). The lock keeps timings off each other's GPU time, but not
+off each other's host cores: on 2026-12-13 (H100, 16 cores) thirteen processes at once made the
+default critic step read 198 us against 88 us alone, and starved the MJX compiles of the solver
+and throughput jobs so that they produced nothing in 8 minutes. Four at once (H200) read 92 us.
+
+    python -m benchmarks.suite --out results/today              # the standard set below
+    python -m benchmarks.suite --out out --only flags,solver_hopper
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+
+JOBS = {  # name: benchmark module and its arguments (the JSON path is added)
+    "flags": ["benchmarks.flags", "--envs", "ant", "--parallel"],
+    "solver_hopper": ["benchmarks.mjx_solver", "--envs", "hopper"],
+    "solver_halfcheetah": ["benchmarks.mjx_solver", "--envs", "halfcheetah"],
+    "throughput_ant": ["benchmarks.throughput", "--envs", "ant", "--seeds", "1,10",
+                       "--pops", "10,100,1000"],
+    "throughput_hopper": ["benchmarks.throughput", "--envs", "hopper", "--seeds", "1,10",
+                          "--generations", "1", "--repeats", "1", "--no-baseline"],
+    "throughput_halfcheetah": ["benchmarks.throughput", "--envs", "halfcheetah", "--seeds",
+                               "1,10", "--generations", "1", "--repeats", "1", "--no-baseline"],
+    "determinism": ["benchmarks.determinism", "--env", "ant", "--set", "episode_length=200",
+                    "total_steps=8000"],
+}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True, help="directory for the jobs' outputs")
+    parser.add_argument("--only", default=",".join(JOBS), help="comma-separated job names")
+    parser.add_argument("--deadline", type=float, default=540.0, help="seconds before stopping")
+    parser.add_argument("--max-parallel", type=int, default=3, help="jobs running at once")
+    parser.add_argument("--extra", nargs="*", default=[],
+                        help="extra jobs as name='module arg ...'")
+    args = parser.parse_args(argv)
+    jobs = {name: JOBS[name] for name in args.only.split(",") if name}
+    for spec in args.extra:
+        name, _, command = spec.partition("=")
+        jobs[name] = command.split()
+    os.makedirs(args.out, exist_ok=True)
+    env = {**os.environ, "BENCH_LOCK": os.path.join(args.out, ".bench.lock"),
+           "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+    procs, queue = {}, list(jobs.items())
+    start = time.monotonic()
+
+    def launch(name, command):
+        log = open(os.path.join(args.out, f"{name}.txt"), "w")
+        cmd = [sys.executable, "-m", *command, "--json", os.path.join(args.out, f"{name}.json")]
+        procs[name] = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                       start_new_session=True)
+        print(f"started {name}: {' '.join(cmd[2:])}", flush=True)
+
+    pending = {}
+    while (queue or pending) and time.monotonic() - start < args.deadline:
+        while queue and len(pending) < args.max_parallel:
+            name, command = queue.pop(0)
+            launch(name, command)
+            pending[name] = procs[name]
+        for name, proc in list(pending.items()):
+            if proc.poll() is not None:
+                print(f"{name}: exit {proc.returncode} after {time.monotonic() - start:.0f} s",
+                      flush=True)
+                del pending[name]
+        time.sleep(1.0)
+    for name, proc in pending.items():
+        os.killpg(proc.pid, signal.SIGTERM)
+        print(f"{name}: stopped at the deadline ({args.deadline:.0f} s)", flush=True)
+    for name, _ in queue:
+        print(f"{name}: not started before the deadline", flush=True)
+    for proc in pending.values():
+        proc.wait()
+    ok = not pending and not queue and all(p.returncode == 0 for p in procs.values())
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
