@@ -291,6 +291,14 @@ def _check_values(c: Config) -> None:
     _require(c.max_generations >= 0, f"max_generations={c.max_generations} must be >= 0")
     _require(c.loop_unroll >= 1, f"loop_unroll={c.loop_unroll} must be >= 1")
     _require(c.eval_every >= 0, f"eval_every={c.eval_every} must be >= 0 (0 = every round)")
+    one_generation = c.episodes_per_generation * c.episode_length
+    _require(
+        c.total_steps >= one_generation,
+        f"total_steps={c.total_steps} is less than one generation of algo={c.algo}: "
+        f"{c.episodes_per_generation} episodes of up to episode_length={c.episode_length} steps "
+        f"count up to {one_generation:,}, so the run would stop after its first generation; "
+        "raise total_steps or lower episode_length or pop_size",
+    )
     _check_variants(c)
     # Imported here: envs imports brax, and only this check needs it.
     from cemrl_jax.envs import check_env

@@ -169,7 +169,7 @@ def test_build_reads_floats_as_integers_and_resume_keeps_the_saved_config(tmp_pa
 
     config, options, resume = build({"env": "toy", "total_steps": 2e4, "num_seeds": 3}, [])
     assert config.total_steps == 20_000 and options.num_seeds == 3 and resume is None
-    saved = Config(env="toy", total_steps=500, actor_hidden=(8,))
+    saved = Config(env="toy", total_steps=500, episode_length=50, actor_hidden=(8,))
     write_run_config(tmp_path, saved, RunOptions(deterministic=True))
     values = {"env": "ant", "total_steps": 900, "actor_hidden": [400, 300], "resume": str(tmp_path)}
     config, options, _ = build(values, ["resume", "total_steps"])

@@ -54,7 +54,7 @@ def test_derived_values():
     assert not Config(algo="cem_ddpg").twin_critic
     assert not Config(algo="cem").uses_critic
     # Worst case: every episode ends after one step, pop_size counted steps per generation.
-    assert Config(env="toy", total_steps=95, pop_size=10).generation_bound == 11
+    assert Config(env="toy", total_steps=95, episode_length=5).generation_bound == 11
     assert Config(env="toy", max_generations=7).generation_bound == 7
 
 
@@ -113,6 +113,8 @@ INVALID = [
     ({"buffer_size": 50, "batch_size": 100}, "buffer_size"),
     ({"num_eval_episodes": 0}, "num_eval_episodes"),
     ({"max_generations": -1}, "max_generations"),
+    ({"total_steps": 9_999}, "total_steps"),  # less than one generation (10 x 1000 steps)
+    ({"algo": "multi_td3", "total_steps": 4_999}, "total_steps"),  # 5 actors' episodes
     ({"loop_unroll": 0}, "loop_unroll"),
     ({"solver_iterations": -1}, "solver_iterations"),
     ({"solver_ls_iterations": -2}, "solver_ls_iterations"),
@@ -163,7 +165,8 @@ VALID_EDGES = [
     {"num_learners": 9, "elitism": True},
     {"start_steps": 0},
     {"buffer_size": 100, "batch_size": 100},
-    {"episode_length": 1, "total_steps": 1},
+    {"episode_length": 1, "total_steps": 10},  # the smallest budget: one generation
+    {"algo": "td3", "total_steps": 1_000},  # td3's generation is one episode
 ]
 
 

@@ -81,7 +81,9 @@ def test_learning_starts_strictly_after_start_steps(edge_generations):
 
 def test_every_episode_ending_at_its_first_step():
     """The worst case of generation_bound: pop_size counted steps per generation."""
-    config = tiny_config(env="toy_first_step", algo="cem", num_learners=0, total_steps=45)
+    config = tiny_config(
+        env="toy_first_step", algo="cem", num_learners=0, total_steps=45, episode_length=4
+    )
     assert config.generation_bound == 6
     state, metrics = jax.jit(make_train(config))(jax.random.key(0))
     metrics = jax.tree.map(np.asarray, metrics)
