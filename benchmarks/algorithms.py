@@ -39,6 +39,8 @@ def summarize(run_dir: str) -> dict:
         text = open(log).read()
         if m := re.search(r"compiled in ([\d.]+) s", text):
             out["compile_s"] = float(m.group(1))
+        if m := re.search(r" steps \| ([^|]+) \| ~", text):  # the runner's first line: the card
+            out["device"] = m.group(1).strip()
     path = os.path.join(run_dir, "metrics.csv")
     if not os.path.exists(path):
         return out
@@ -95,6 +97,7 @@ def main(argv=None):
         print(rows[-1], flush=True)
     print(f"env={args.env} seeds={args.seeds} total_steps={args.total_steps} "
           f"parallel={args.parallel} set={' '.join(args.set)}")
+    print("device: " + ", ".join(sorted({str(r.get("device", "?")) for r in rows})))
     _print_table(rows)
     if args.json:
         json.dump({"rows": rows, "args": vars(args)}, open(args.json, "w"), indent=2,

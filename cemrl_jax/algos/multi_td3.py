@@ -137,7 +137,8 @@ def make_trainer(config: Config) -> Trainer:
         )
         played = evaluation.episode_return.reshape(num, num_eval)  # [num_actors, num_eval]
         returns = jnp.where(evaluate, played, state.eval_returns)
-        best_params = common.take(actors.params, jnp.argmax(returns.mean(axis=1)))
+        # The actor deployed is the one that was evaluated (as it was at the start of this round).
+        best_params = common.take(state.actors.params, jnp.argmax(played.mean(axis=1)))
         next_eval = state.total_steps + config.eval_every  # ">= 5000 steps since the last"
         new_state = MultiTD3State(
             actors=actors,
