@@ -1,0 +1,81 @@
+"""The benchmark harness itself: timing lock, override parsing, the algorithms table's reader.
+
+No benchmark is timed here (speed claims live in benchmarks/, never in tests); these check the
+pieces whose failure would make a benchmark's numbers wrong without any error.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from benchmarks.algorithms import summarize
+from benchmarks.common import exclusive, parse_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+
+_HOLDER = textwrap.dedent(
+    """
+    import sys, time
+    from benchmarks.common import exclusive
+    with exclusive():
+        start = time.time()
+        time.sleep(1.5)
+        with exclusive():  # re-entrant: the process holds the lock already
+            time.sleep(0.1)
+        print(start, time.time())
+    """
+)
+
+
+def test_exclusive_lets_one_process_time_at_a_time(tmp_path):
+    env = {**os.environ, "BENCH_LOCK": str(tmp_path / "lock"), "PYTHONPATH": str(ROOT)}
+    procs = [
+        subprocess.Popen([sys.executable, "-c", _HOLDER], env=env, stdout=subprocess.PIPE,
+                         text=True, cwd=ROOT)
+        for _ in range(3)
+    ]
+    spans = sorted(tuple(map(float, p.communicate(timeout=120)[0].split())) for p in procs)
+    assert all(p.returncode == 0 for p in procs)
+    for (_, end), (start, _) in zip(spans, spans[1:], strict=False):
+        assert start >= end, f"two processes held the lock at once: {spans}"
+
+
+def test_exclusive_without_a_lock_file_is_a_no_op(monkeypatch):
+    monkeypatch.delenv("BENCH_LOCK", raising=False)
+    start = time.perf_counter()
+    with exclusive(), exclusive():
+        pass
+    assert time.perf_counter() - start < 1.0
+
+
+def test_parse_overrides_types_values():
+    assert parse_overrides(["episode_length=200", "actor_hidden=[64,64]", "env=hopper",
+                            "flat_optimizer=True", "actor_lr=3e-4"]) == {
+        "episode_length": 200, "actor_hidden": [64, 64], "env": "hopper",
+        "flat_optimizer": True, "actor_lr": 3e-4,
+    }
+
+
+def test_summarize_reads_each_seeds_last_row(tmp_path):
+    (tmp_path / "metrics.csv").write_text(
+        "seed,generation,env_steps,eval_env_steps,wall_time,eval_return\n"
+        "0,1,100,0,1.0,5.0\n"
+        "1,1,120,0,1.0,7.0\n"
+        "0,2,210,100,2.0,9.0\n"
+        "1,2,230,120,2.5,13.0\n"
+    )
+    (tmp_path / "run.log").write_text(
+        "[x][INFO] td3 on toy (toy, obs 2, action 2) | seeds 0..1 | 200 steps | cpu | ~0.01 GiB "
+        "| /tmp\n[x][INFO] compiled in 12.5 s (init 1.0 s, 1 generation 11.5 s)\n"
+    )
+    row = summarize(str(tmp_path))
+    assert row["seeds"] == 2 and row["generations"] == 2 and row["steps"] == 220.0
+    assert row["return_mean"] == pytest.approx(11.0) and row["return_std"] == pytest.approx(2.0)
+    assert row["train_s"] == 2.5 and row["compile_s"] == 12.5 and row["device"] == "cpu"
