@@ -39,12 +39,22 @@ JOBS = {  # name: benchmark module and its arguments (the JSON path is added)
     "determinism": ["benchmarks.determinism", "--env", "ant", "--set", "episode_length=200",
                     "total_steps=8000"],
 }
+STANDARD = tuple(JOBS)  # what runs without --only
+JOBS.update({  # long ones, each best run alone (--only NAME)
+    "first_look_1M": ["benchmarks.first_look", "--env", "ant", "--total-steps", "1000000",
+                      "--seeds", "1"],
+    "solver_walker2d": ["benchmarks.mjx_solver", "--envs", "walker2d"],
+    "throughput_hopper_ls10": ["benchmarks.throughput", "--envs", "hopper", "--seeds", "1,10",
+                               "--generations", "1", "--repeats", "1", "--no-baseline",
+                               "--set", "solver_ls_iterations=10"],
+})
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, help="directory for the jobs' outputs")
-    parser.add_argument("--only", default=",".join(JOBS), help="comma-separated job names")
+    parser.add_argument("--only", default=",".join(STANDARD),
+                        help=f"comma-separated job names, of: {', '.join(JOBS)}")
     parser.add_argument("--deadline", type=float, default=540.0, help="seconds before stopping")
     parser.add_argument("--max-parallel", type=int, default=3, help="jobs running at once")
     parser.add_argument("--extra", nargs="*", default=[],
