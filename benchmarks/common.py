@@ -42,21 +42,15 @@ def exclusive():
     cores, but time one at a time, so no measurement shares the card. Without `BENCH_LOCK`: no-op.
     """
     path = os.environ.get("BENCH_LOCK")
-    if not path or _LOCK_DEPTH[0]:  # no lock asked for, or this process holds it already
+    with contextlib.ExitStack() as stack:
+        if path and not _LOCK_DEPTH[0]:  # not held by this process yet
+            lock = stack.enter_context(open(path, "a"))  # closing it releases the lock
+            fcntl.flock(lock, fcntl.LOCK_EX)
         _LOCK_DEPTH[0] += 1
         try:
             yield
         finally:
             _LOCK_DEPTH[0] -= 1
-        return
-    with open(path, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        _LOCK_DEPTH[0] += 1
-        try:
-            yield
-        finally:
-            _LOCK_DEPTH[0] -= 1
-            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def compiled(fn: Callable, *args) -> Callable:

@@ -40,8 +40,7 @@ from cemrl_jax.td3 import make_td3
 
 def learning_state(trainer, config: Config, key, num_seeds: int):
     """A state `num_seeds` wide, learning on, full buffer, actor_steps of a 1000-step task."""
-    env = trainer.env
-    obs_size = observation_size(env)
+    env, obs_size = trainer.env, trainer.obs_size
 
     def one(k):
         state = trainer.init(k)
@@ -144,7 +143,7 @@ def baseline(config: Config, episode_steps: int = 100, updates: int = 300) -> di
     critic_net = make_critic(config)
     td3 = make_td3(config, actor, critic_net)
     key = jax.random.key(2)
-    obs_size = observation_size(env)
+    obs_size = trainer.obs_size
     obs0, act0 = jnp.zeros((obs_size,)), jnp.zeros((env.action_size,))
     params = actor.init(key, obs0)
     buffer = random_buffer(key, config, obs_size, env.action_size)

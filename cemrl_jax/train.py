@@ -68,6 +68,7 @@ class Trainer(NamedTuple):
     step: Any  # (TrainState) -> (TrainState, Metrics): one whole generation
     env: Env
     actor: Actor
+    obs_size: int  # env's observation size (traced once here: Brax's property runs reset)
 
 
 def _take(tree: Params, index) -> Params:
@@ -401,7 +402,7 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
         )
         return new_state, metrics
 
-    return Trainer(init=init, step=step, env=env, actor=actor)
+    return Trainer(init=init, step=step, env=env, actor=actor, obs_size=obs_size)
 
 
 def make_train(config: Config):

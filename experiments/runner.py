@@ -35,7 +35,7 @@ import yaml
 import cemrl_jax
 from cemrl_jax.checkpoint import Checkpointer, save_policy
 from cemrl_jax.config import Config
-from cemrl_jax.envs import TOY_ENVS, observation_size
+from cemrl_jax.envs import TOY_ENVS
 from cemrl_jax.logger import MetricsLogger, order_columns
 from cemrl_jax.memory import check_fits
 from cemrl_jax.train import make_trainer
@@ -349,7 +349,7 @@ class Runner:
             raise ValueError(f"total_steps={config.total_steps} must be < 2**31 (int32 counters)")
         self.trainer = make_trainer(config)  # builds the environment; checks one seed fits
         self.env = self.trainer.env
-        self.obs_size = observation_size(self.env)  # traced: no eager reset
+        self.obs_size = self.trainer.obs_size
         self.need = check_fits(
             config, self.obs_size, self.env.action_size, options.num_seeds
         )

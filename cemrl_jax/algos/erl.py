@@ -240,4 +240,4 @@ def make_trainer(config: Config) -> Trainer:
         )
         return new_state, metrics
 
-    return Trainer(init=init, step=step, env=env, actor=actor)
+    return Trainer(init=init, step=step, env=env, actor=actor, obs_size=obs_size)
