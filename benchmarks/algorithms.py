@@ -2,9 +2,10 @@
 
 Each algorithm is one `python -m experiments.run env=<env> algo=<algo> num_seeds=<n> ...` process
 (the seeds vmapped in one program), so this measures exactly what users run, one after another.
-`--parallel` starts them all at once, but do not expect a gain: processes sharing one GPU take
-turns (time-slicing, no MPS). On 2026-12-13 six hopper runs at once on an H200 each ran at about
-a sixth of its speed alone (CEM: 48k steps in 500 s, TD3: 4.9k). After
+`--max-parallel N` keeps N running at once: their GPU work does not overlap (processes sharing one
+GPU take turns: time-slicing, no MPS; on 2026-12-13 six hopper runs at once on an H200 each ran at
+about a sixth of its speed alone), but one's compilation, on the host's cores, overlaps another's
+training, so 2 saves about a compile per algorithm. `--parallel` starts all at once. After
 `--deadline` seconds a run still going gets SIGTERM (the runner saves and stops after the current
 generation) and is reported at the steps it reached.
 
@@ -69,26 +70,34 @@ def main(argv=None):
     parser.add_argument("--total-steps", type=int, default=200_000)
     parser.add_argument("--set", nargs="*", default=[], help="more key=value for every run")
     parser.add_argument("--runs", default="runs/algorithms", help="where the run directories go")
-    parser.add_argument("--parallel", action="store_true")
+    parser.add_argument("--parallel", action="store_true", help="all at once")
+    parser.add_argument("--max-parallel", type=int, default=1, help="runs at once")
     parser.add_argument("--deadline", type=float, default=float("inf"))
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
     env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
     start = time.monotonic()
     procs, dirs = {}, {}
-    for algo in args.algos.split(","):
+    algos = args.algos.split(",")
+    width = len(algos) if args.parallel else max(1, args.max_parallel)
+    for i, algo in enumerate(algos):
         dirs[algo] = os.path.abspath(os.path.join(args.runs, f"{args.env}-{algo}"))
         cmd = [sys.executable, "-m", "experiments.run", f"env={args.env}", f"algo={algo}",
                f"num_seeds={args.seeds}", f"total_steps={args.total_steps}", "progress=false",
                "tensorboard=false", "checkpoint_every=0", f"hydra.run.dir={dirs[algo]}",
                *args.set]
+        while sum(p.poll() is None for p, _ in procs.values()) >= width:  # wait for a slot
+            if time.monotonic() - start >= args.deadline:
+                break
+            time.sleep(1.0)
+        if time.monotonic() - start >= args.deadline:
+            print(f"{algo}: not started before the deadline", flush=True)
+            continue
         os.makedirs(dirs[algo], exist_ok=True)
         out = open(os.path.join(dirs[algo], "stdout.txt"), "w")
         procs[algo] = (subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT),
                        time.monotonic())
         print(f"started {algo}", flush=True)
-        if not args.parallel:
-            _wait(procs[algo][0], start + args.deadline)
     rows = []
     for algo, (proc, began) in procs.items():
         finished = _wait(proc, start + args.deadline)
@@ -96,7 +105,7 @@ def main(argv=None):
                      "process_s": time.monotonic() - began, **summarize(dirs[algo])})
         print(rows[-1], flush=True)
     print(f"env={args.env} seeds={args.seeds} total_steps={args.total_steps} "
-          f"parallel={args.parallel} set={' '.join(args.set)}")
+          f"at_once={width} set={' '.join(args.set)}")
     print("device: " + ", ".join(sorted({str(r.get("device", "?")) for r in rows})))
     _print_table(rows)
     if args.json:

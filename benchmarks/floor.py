@@ -122,7 +122,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", default="ant,halfcheetah,hopper")
     parser.add_argument("--backend", default="mjx")
-    parser.add_argument("--loop-unroll", type=int, default=1)
+    parser.add_argument("--loop-unroll", type=int, default=Config.loop_unroll,
+                        help="gradient steps per loop iteration (default: the Config default)")
     parser.add_argument("--parts", default="env,learner")
     parser.add_argument("--set", nargs="*", default=[], help="Config overrides key=value")
     parser.add_argument("--json", default=None)

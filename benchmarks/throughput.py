@@ -203,7 +203,8 @@ def main(argv=None):
     parser.add_argument("--pops", default="10", help="population sizes; >10 = scaling rows")
     parser.add_argument("--generations", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per phase")
-    parser.add_argument("--loop-unroll", type=int, default=1)
+    parser.add_argument("--loop-unroll", type=int, default=Config.loop_unroll,
+                        help="gradient steps per loop iteration (default: the Config default)")
     parser.add_argument("--no-phases", action="store_true")
     parser.add_argument("--no-baseline", action="store_true")
     parser.add_argument("--set", nargs="*", default=[], help="Config overrides key=value")
