@@ -230,6 +230,16 @@ def main(argv=None):
             rows.append({"env": name, "seeds": num_seeds, "pop": config.pop_size, **r,
                          "gen_floor_s": floor_gen, "x_floor": r["gen_s"] / floor_gen})
             print(rows[-1], flush=True)
+        if not args.no_baseline:
+            b = baseline(config)
+            mine = sorted((r for r in rows if r["env"] == name), key=lambda r: r["seeds"])
+            ours = mine[0]["gen_s"]  # the fewest seeds; the baseline runs one
+            base_rows.append({"env": name, **b, "ours_gen_s": ours,
+                              "speedup": b["baseline_gen_s"] / ours,
+                              # n seeds vmapped against n baseline runs one after another
+                              "speedup_most_seeds": b["baseline_gen_s"] * mine[-1]["seeds"]
+                              / mine[-1]["gen_s"]})
+            print(base_rows[-1], flush=True)
         if not args.no_phases:
             p = phases(config, args.repeats)
             row = {"env": name, "pop": config.pop_size}
@@ -246,12 +256,6 @@ def main(argv=None):
             p = phases(big.replace(num_learners=0, algo="cem"), args.repeats)
             phase_rows.append({"env": name, "pop": pop, **p})
             print(phase_rows[-1], flush=True)
-        if not args.no_baseline:
-            b = baseline(config)
-            ours = next(r["gen_s"] for r in rows if r["env"] == name and r["seeds"] == 1)
-            base_rows.append({"env": name, **b, "ours_gen_s": ours,
-                              "speedup": b["baseline_gen_s"] / ours})
-            print(base_rows[-1], flush=True)
 
     print(header())
     print(f"loop_unroll={args.loop_unroll}\n")
@@ -265,7 +269,7 @@ def main(argv=None):
     if base_rows:
         print()
         print(table(base_rows, ["env", "env_call_ms", "critic_call_us", "actor_call_us",
-                                "baseline_gen_s", "ours_gen_s", "speedup"]))
+                                "baseline_gen_s", "ours_gen_s", "speedup", "speedup_most_seeds"]))
     write_json(args.json, {"end_to_end": rows, "phases": phase_rows, "baseline": base_rows,
                            "loop_unroll": args.loop_unroll})
 
