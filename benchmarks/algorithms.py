@@ -46,10 +46,15 @@ def summarize(run_dir: str) -> dict:
     if not os.path.exists(path):
         return out
     last = {}  # seed -> its last row
+    curves = {}  # seed -> [[eval_env_steps, eval_return], ...] of the rows that evaluated
     for row in csv.DictReader(open(path)):
         last[row["seed"]] = row
+        if row.get("evaluated", "1") not in ("0", "False"):
+            curves.setdefault(row["seed"], []).append(
+                [float(row["eval_env_steps"]), float(row["eval_return"])])
     if not last:
         return out
+    out["curves"] = curves  # seeds evaluate at their own steps (TD3's episodes differ in length)
     returns = np.array([float(r["eval_return"]) for r in last.values()])
     out.update(
         seeds=len(last),

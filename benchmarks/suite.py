@@ -48,6 +48,16 @@ JOBS.update({  # long ones, each best run alone (--only NAME)
                                "--generations", "1", "--repeats", "1", "--no-baseline",
                                "--set", "solver_ls_iterations=10"],
 })
+# Issue 5's table (every algorithm, hopper, 200k counted steps, 3 seeds) in calls that fit the
+# device's 10-minute limit; each job stops its runs at 500 s and reports the steps they reached.
+_HOPPER_TABLE = ["benchmarks.algorithms", "--env", "hopper", "--seeds", "3", "--total-steps",
+                 "200000", "--max-parallel", "2", "--deadline", "500", "--runs", "/tmp/algos",
+                 "--set", "solver_ls_iterations=10", "compile_cache=null", "--algos"]
+JOBS.update({
+    "algos_hopper_cem": [*_HOPPER_TABLE, "cem_td3,cem"],
+    "algos_hopper_more": [*_HOPPER_TABLE, "cem_ddpg,multi_td3,erl"],
+    "algos_hopper_td3": [*_HOPPER_TABLE, "td3"],
+})
 
 
 def main(argv=None):

@@ -79,3 +79,15 @@ def test_summarize_reads_each_seeds_last_row(tmp_path):
     assert row["seeds"] == 2 and row["generations"] == 2 and row["steps"] == 220.0
     assert row["return_mean"] == pytest.approx(11.0) and row["return_std"] == pytest.approx(2.0)
     assert row["train_s"] == 2.5 and row["compile_s"] == 12.5 and row["device"] == "cpu"
+    assert row["curves"] == {"0": [[0.0, 5.0], [100.0, 9.0]], "1": [[0.0, 7.0], [120.0, 13.0]]}
+
+
+def test_summarize_curve_keeps_only_evaluated_rounds(tmp_path):
+    (tmp_path / "metrics.csv").write_text(
+        "seed,generation,env_steps,eval_env_steps,wall_time,eval_return,evaluated\n"
+        "0,1,100,0,1.0,5.0,1\n"
+        "0,2,210,0,2.0,5.0,0\n"
+        "0,3,320,210,3.0,8.0,1\n"
+    )
+    row = summarize(str(tmp_path))
+    assert row["curves"] == {"0": [[0.0, 5.0], [210.0, 8.0]]} and row["return_mean"] == 8.0
