@@ -67,7 +67,7 @@ def summarize(run_dir: str) -> dict:
     return out
 
 
-def main(argv=None):
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="hopper")
     parser.add_argument("--algos", default=",".join(ALGOS))
@@ -79,13 +79,17 @@ def main(argv=None):
     parser.add_argument("--max-parallel", type=int, default=1, help="runs at once")
     parser.add_argument("--deadline", type=float, default=float("inf"))
     parser.add_argument("--json", default=None)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None):
+    args = make_parser().parse_args(argv)
     env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
     start = time.monotonic()
     procs, dirs = {}, {}
     algos = args.algos.split(",")
     width = len(algos) if args.parallel else max(1, args.max_parallel)
-    for i, algo in enumerate(algos):
+    for algo in algos:
         dirs[algo] = os.path.abspath(os.path.join(args.runs, f"{args.env}-{algo}"))
         cmd = [sys.executable, "-m", "experiments.run", f"env={args.env}", f"algo={algo}",
                f"num_seeds={args.seeds}", f"total_steps={args.total_steps}", "progress=false",

@@ -45,13 +45,17 @@ def one_variant(config: Config) -> dict:
             "mismatched_leaves": mismatched, "bitwise_equal": mismatched == 0}
 
 
-def main(argv=None):
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="ant")
     parser.add_argument("--set", nargs="*", default=[])
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--json", default=None)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None):
+    args = make_parser().parse_args(argv)
     config = Config(env=args.env, **parse_overrides(args.set))
     if args.child:
         print(json.dumps(one_variant(config)))

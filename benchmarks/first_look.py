@@ -54,14 +54,18 @@ def run(config: Config, num_seeds: int) -> dict:
     }
 
 
-def main(argv=None):
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="ant")
     parser.add_argument("--total-steps", type=int, default=100_000)
     parser.add_argument("--seeds", default="1,10")
     parser.add_argument("--set", nargs="*", default=[], help="Config overrides key=value")
     parser.add_argument("--json", default=None)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None):
+    args = make_parser().parse_args(argv)
     config = Config(env=args.env, total_steps=args.total_steps, **parse_overrides(args.set))
     rows = []
     for n in map(int, args.seeds.split(",")):

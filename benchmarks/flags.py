@@ -34,14 +34,18 @@ VARIANTS = {  # name: (XLA flags, loop_unroll, Config overrides, parts measured)
 }
 
 
-def main(argv=None):
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", default="ant")
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--json", default=None)
     parser.add_argument("--parallel", action="store_true", help="start all variants at once")
     parser.add_argument("--set", nargs="*", default=[], help="Config overrides for every variant")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None):
+    args = make_parser().parse_args(argv)
     names = args.variants.split(",")
     lock = os.environ.get("BENCH_LOCK") or os.path.join(tempfile.gettempdir(), "bench.lock")
     procs = {}

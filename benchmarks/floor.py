@@ -118,7 +118,7 @@ COLUMNS = ["env", "backend", "batch", "env_step_ms", "critic_step_us", "actor_st
            "empty_iter_us", "gen_floor_s", "run_floor_s (1M)"]
 
 
-def main(argv=None):
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", default="ant,halfcheetah,hopper")
     parser.add_argument("--backend", default="mjx")
@@ -127,7 +127,11 @@ def main(argv=None):
     parser.add_argument("--parts", default="env,learner")
     parser.add_argument("--set", nargs="*", default=[], help="Config overrides key=value")
     parser.add_argument("--json", default=None)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None):
+    args = make_parser().parse_args(argv)
     config = Config(loop_unroll=args.loop_unroll, **parse_overrides(args.set))
     rows = measure(args.envs.split(","), args.backend, config, args.parts.split(","))
     print(header())

@@ -43,7 +43,7 @@ def compiled_bytes(trainer, num_seeds: int) -> dict:
     }
 
 
-def main(argv=None):
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="ant")
     parser.add_argument("--seeds", default="1,10,100")
@@ -51,7 +51,11 @@ def main(argv=None):
     parser.add_argument("--compile", action="store_true", help="also compile (slow on CPU)")
     parser.add_argument("--set", nargs="*", default=[], help="Config overrides key=value")
     parser.add_argument("--json", default=None)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None):
+    args = make_parser().parse_args(argv)
     base = Config(env=args.env, **parse_overrides(args.set))
     env = env_from_config(base)
     obs_size, action_size = observation_size(env), env.action_size

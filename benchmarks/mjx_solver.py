@@ -85,12 +85,16 @@ def visited_states(env, count: int = 256, steps: int = 50):
     return locked_call(run, states)
 
 
-def main(argv=None):
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", default="halfcheetah,hopper,walker2d")
     parser.add_argument("--batch", type=int, default=20)
     parser.add_argument("--json", default=None)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None):
+    args = make_parser().parse_args(argv)
     rows = []
     for name in args.envs.split(","):
         ref = env_with(name, REFERENCE)

@@ -60,7 +60,7 @@ JOBS.update({
 })
 
 
-def main(argv=None):
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, help="directory for the jobs' outputs")
     parser.add_argument("--only", default=",".join(STANDARD),
@@ -69,7 +69,11 @@ def main(argv=None):
     parser.add_argument("--max-parallel", type=int, default=3, help="jobs running at once")
     parser.add_argument("--extra", nargs="*", default=[],
                         help="extra jobs as name='module arg ...'")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None):
+    args = make_parser().parse_args(argv)
     jobs = {name: JOBS[name] for name in args.only.split(",") if name}
     for spec in args.extra:
         name, _, command = spec.partition("=")

@@ -195,7 +195,7 @@ def baseline(config: Config, episode_steps: int = 100, updates: int = 300) -> di
     }
 
 
-def main(argv=None):
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", default="ant,halfcheetah,hopper")
     parser.add_argument("--backend", default="mjx")
@@ -209,7 +209,11 @@ def main(argv=None):
     parser.add_argument("--no-baseline", action="store_true")
     parser.add_argument("--set", nargs="*", default=[], help="Config overrides key=value")
     parser.add_argument("--json", default=None)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None):
+    args = make_parser().parse_args(argv)
     overrides = parse_overrides(args.set)
 
     rows, phase_rows, base_rows = [], [], []

@@ -91,3 +91,25 @@ def test_summarize_curve_keeps_only_evaluated_rounds(tmp_path):
     )
     row = summarize(str(tmp_path))
     assert row["curves"] == {"0": [[0.0, 5.0], [210.0, 8.0]]} and row["return_mean"] == 8.0
+
+
+@pytest.mark.parametrize("name", sorted(__import__("benchmarks.suite").suite.JOBS))
+def test_every_suite_job_parses_and_names_real_fields(name):
+    """A typo in a named job would only show on the GPU machine, after a paid start."""
+    import dataclasses
+    import importlib
+
+    from benchmarks.suite import JOBS
+    from cemrl_jax import Config
+    from experiments.runner import RunOptions
+
+    module, *job_args = JOBS[name]
+    args = importlib.import_module(module).make_parser().parse_args([*job_args, "--json", "x"])
+    known = {f.name for f in dataclasses.fields(Config)} | {
+        f.name for f in dataclasses.fields(RunOptions)}
+    for key in parse_overrides(getattr(args, "set", [])):
+        assert key in known, f"job {name}: unknown override {key}"
+    if module == "benchmarks.algorithms":
+        from benchmarks.algorithms import ALGOS
+
+        assert set(args.algos.split(",")) <= set(ALGOS), f"job {name}: {args.algos}"
