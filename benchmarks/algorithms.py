@@ -29,6 +29,8 @@ import time
 
 import numpy as np
 
+from benchmarks.common import benchmark_parser
+
 ALGOS = ("cem_td3", "cem_ddpg", "cem", "td3", "multi_td3", "erl")
 
 
@@ -68,17 +70,15 @@ def summarize(run_dir: str) -> dict:
 
 
 def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = benchmark_parser(__doc__, "more key=value for every run")
     parser.add_argument("--env", default="hopper")
     parser.add_argument("--algos", default=",".join(ALGOS))
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--total-steps", type=int, default=200_000)
-    parser.add_argument("--set", nargs="*", default=[], help="more key=value for every run")
     parser.add_argument("--runs", default="runs/algorithms", help="where the run directories go")
     parser.add_argument("--parallel", action="store_true", help="all at once")
     parser.add_argument("--max-parallel", type=int, default=1, help="runs at once")
     parser.add_argument("--deadline", type=float, default=float("inf"))
-    parser.add_argument("--json", default=None)
     return parser
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import datetime
 import fcntl
@@ -13,6 +14,16 @@ import time
 from collections.abc import Callable, Sequence
 
 import jax
+
+
+def benchmark_parser(doc: str, overrides: str | None = "Config overrides key=value"):
+    """The arguments every benchmark shares: `--json PATH`, and `--set k=v ...` unless
+    `overrides` is None (its text is the help); the script adds its own."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--json", default=None, help="also write the results here")
+    if overrides is not None:
+        parser.add_argument("--set", nargs="*", default=[], help=overrides)
+    return parser
 
 
 def card_name() -> str:

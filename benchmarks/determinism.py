@@ -20,7 +20,7 @@ import time
 import jax
 import numpy as np
 
-from benchmarks.common import card_name, exclusive, parse_overrides, table
+from benchmarks.common import benchmark_parser, card_name, exclusive, parse_overrides, table
 from cemrl_jax import Config, make_train
 
 FLAG = "--xla_gpu_deterministic_ops=true"
@@ -46,11 +46,9 @@ def one_variant(config: Config) -> dict:
 
 
 def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--env", default="ant")
-    parser.add_argument("--set", nargs="*", default=[])
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--json", default=None)
     return parser
 
 

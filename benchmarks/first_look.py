@@ -15,7 +15,14 @@ import time
 import jax
 import numpy as np
 
-from benchmarks.common import exclusive, header, parse_overrides, table, write_json
+from benchmarks.common import (
+    benchmark_parser,
+    exclusive,
+    header,
+    parse_overrides,
+    table,
+    write_json,
+)
 from cemrl_jax import Config, make_train
 
 
@@ -55,12 +62,10 @@ def run(config: Config, num_seeds: int) -> dict:
 
 
 def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--env", default="ant")
     parser.add_argument("--total-steps", type=int, default=100_000)
     parser.add_argument("--seeds", default="1,10")
-    parser.add_argument("--set", nargs="*", default=[], help="Config overrides key=value")
-    parser.add_argument("--json", default=None)
     return parser
 
 

@@ -18,7 +18,7 @@ import subprocess
 import sys
 import tempfile
 
-from benchmarks.common import table
+from benchmarks.common import benchmark_parser, table
 
 COMMAND_BUFFER_ALL = (
     "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE"
@@ -35,12 +35,10 @@ VARIANTS = {  # name: (XLA flags, loop_unroll, Config overrides, parts measured)
 
 
 def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = benchmark_parser(__doc__, "Config overrides for every variant")
     parser.add_argument("--envs", default="ant")
     parser.add_argument("--variants", default=",".join(VARIANTS))
-    parser.add_argument("--json", default=None)
     parser.add_argument("--parallel", action="store_true", help="start all variants at once")
-    parser.add_argument("--set", nargs="*", default=[], help="Config overrides for every variant")
     return parser
 
 

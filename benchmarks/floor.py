@@ -16,7 +16,14 @@ import argparse
 import jax
 import jax.numpy as jnp
 
-from benchmarks.common import header, median_time, parse_overrides, table, write_json
+from benchmarks.common import (
+    benchmark_parser,
+    header,
+    median_time,
+    parse_overrides,
+    table,
+    write_json,
+)
 from cemrl_jax import Config, replay
 from cemrl_jax import train as train_lib
 from cemrl_jax.envs import env_from_config, observation_size
@@ -119,14 +126,12 @@ COLUMNS = ["env", "backend", "batch", "env_step_ms", "critic_step_us", "actor_st
 
 
 def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--envs", default="ant,halfcheetah,hopper")
     parser.add_argument("--backend", default="mjx")
     parser.add_argument("--loop-unroll", type=int, default=Config.loop_unroll,
                         help="gradient steps per loop iteration (default: the Config default)")
     parser.add_argument("--parts", default="env,learner")
-    parser.add_argument("--set", nargs="*", default=[], help="Config overrides key=value")
-    parser.add_argument("--json", default=None)
     return parser
 
 

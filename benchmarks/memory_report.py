@@ -16,7 +16,7 @@ import itertools
 
 import jax
 
-from benchmarks.common import card_name, parse_overrides, table, write_json
+from benchmarks.common import benchmark_parser, card_name, parse_overrides, table, write_json
 from cemrl_jax import Config, make_trainer
 from cemrl_jax.envs import env_from_config, observation_size
 from cemrl_jax.memory import device_bytes_limit, estimate_bytes
@@ -44,13 +44,11 @@ def compiled_bytes(trainer, num_seeds: int) -> dict:
 
 
 def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--env", default="ant")
     parser.add_argument("--seeds", default="1,10,100")
     parser.add_argument("--buffers", default="100000,1000000")
     parser.add_argument("--compile", action="store_true", help="also compile (slow on CPU)")
-    parser.add_argument("--set", nargs="*", default=[], help="Config overrides key=value")
-    parser.add_argument("--json", default=None)
     return parser
 
 

@@ -20,7 +20,7 @@ import argparse
 import jax
 import jax.numpy as jnp
 
-from benchmarks.common import header, locked_call, median_time, table, write_json
+from benchmarks.common import benchmark_parser, header, locked_call, median_time, table, write_json
 from cemrl_jax.envs import make_env
 
 VARIANTS = {
@@ -86,10 +86,9 @@ def visited_states(env, count: int = 256, steps: int = 50):
 
 
 def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = benchmark_parser(__doc__, overrides=None)
     parser.add_argument("--envs", default="halfcheetah,hopper,walker2d")
     parser.add_argument("--batch", type=int, default=20)
-    parser.add_argument("--json", default=None)
     return parser
 
 

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks.common import (
+    benchmark_parser,
     exclusive,
     header,
     locked_call,
@@ -196,7 +197,7 @@ def baseline(config: Config, episode_steps: int = 100, updates: int = 300) -> di
 
 
 def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--envs", default="ant,halfcheetah,hopper")
     parser.add_argument("--backend", default="mjx")
     parser.add_argument("--seeds", default="1,10")
@@ -207,8 +208,6 @@ def make_parser() -> argparse.ArgumentParser:
                         help="gradient steps per loop iteration (default: the Config default)")
     parser.add_argument("--no-phases", action="store_true")
     parser.add_argument("--no-baseline", action="store_true")
-    parser.add_argument("--set", nargs="*", default=[], help="Config overrides key=value")
-    parser.add_argument("--json", default=None)
     return parser
 
 
