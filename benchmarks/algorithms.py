@@ -9,6 +9,14 @@ training, so 2 saves about a compile per algorithm. `--parallel` starts all at o
 `--deadline` seconds a run still going gets SIGTERM (the runner saves and stops after the current
 generation) and is reported at the steps it reached.
 
+`--resume` continues, instead of starting again, every run that `--runs` already holds with a
+checkpoint (one that a deadline stopped): a budget too long for one call of the GPU machine (10
+minutes; TD3 on hopper needs ~13 for 200k steps) finishes over two calls on the same warm
+machine, as long as `--runs` lies where files stay between calls (an ignored path such as
+`runs/`, not a carried one). A run saved with other settings (env, algo, seeds, budget,
+`--set`) is refused, not continued. Training seconds add up over the calls (the runner keeps the
+wall-clock of earlier sessions); compile seconds are summed over the calls.
+
     python -m benchmarks.algorithms --env hopper --seeds 3 --total-steps 200000 --out out/algos
 
 The table: counted steps reached (mean over seeds), final mean-actor return (mean and std over
@@ -28,6 +36,7 @@ import sys
 import time
 
 import numpy as np
+import yaml
 
 from benchmarks.common import benchmark_parser
 
@@ -40,8 +49,8 @@ def summarize(run_dir: str) -> dict:
     log = os.path.join(run_dir, "run.log")
     if os.path.exists(log):
         text = open(log).read()
-        if m := re.search(r"compiled in ([\d.]+) s", text):
-            out["compile_s"] = float(m.group(1))
+        if compiles := re.findall(r"compiled in ([\d.]+) s", text):  # one per call (resumes)
+            out["compile_s"] = sum(map(float, compiles))
         if m := re.search(r" steps \| ([^|]+) \| ~", text):  # the runner's first line: the card
             out["device"] = m.group(1).strip()
     path = os.path.join(run_dir, "metrics.csv")
@@ -79,7 +88,42 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--parallel", action="store_true", help="all at once")
     parser.add_argument("--max-parallel", type=int, default=1, help="runs at once")
     parser.add_argument("--deadline", type=float, default=float("inf"))
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the runs in --runs that have a checkpoint")
     return parser
+
+
+def saved_run(run_dir: str, expected: dict) -> bool:
+    """True if `run_dir` holds a checkpointed run of `expected` (config keys -> values) to resume.
+
+    ValueError if it holds a checkpointed run of anything else. `expected` holds Hydra values as
+    YAML reads them (`null`, `[400,300]`); keys that are neither Config nor runner fields are not
+    compared.
+    """
+    from cemrl_jax.checkpoint import Checkpointer
+    from experiments.runner import read_run_config
+
+    checkpoints = os.path.join(run_dir, "checkpoints")
+    if not os.path.isdir(checkpoints) or not os.listdir(checkpoints):
+        return False
+    checkpointer = Checkpointer(checkpoints, async_save=False)
+    try:
+        if checkpointer.latest() is None:
+            return False
+    finally:
+        checkpointer.close()
+    saved = read_run_config(run_dir)
+    values = {**saved["config"], **saved["runner"]}
+    differ = [f"{k}={values[k]!r} (asked {v!r})" for k, v in expected.items()
+              if k in values and _norm(values[k]) != _norm(v)]
+    if differ:
+        raise ValueError(f"--resume: {run_dir} holds another run: {', '.join(differ)}; "
+                         "remove it or choose another --runs")
+    return True
+
+
+def _norm(value):
+    return list(value) if isinstance(value, tuple) else value
 
 
 def main(argv=None):
@@ -89,12 +133,18 @@ def main(argv=None):
     procs, dirs = {}, {}
     algos = args.algos.split(",")
     width = len(algos) if args.parallel else max(1, args.max_parallel)
+    overrides = {k: yaml.safe_load(v) for k, _, v in (p.partition("=") for p in args.set)}
     for algo in algos:
         dirs[algo] = os.path.abspath(os.path.join(args.runs, f"{args.env}-{algo}"))
-        cmd = [sys.executable, "-m", "experiments.run", f"env={args.env}", f"algo={algo}",
-               f"num_seeds={args.seeds}", f"total_steps={args.total_steps}", "progress=false",
-               "tensorboard=false", "checkpoint_every=0", f"hydra.run.dir={dirs[algo]}",
-               *args.set]
+        expected = {"env": args.env, "algo": algo, "num_seeds": args.seeds,
+                    "total_steps": args.total_steps, **overrides}
+        if args.resume and saved_run(dirs[algo], expected):
+            cmd = [sys.executable, "-m", "experiments.run", f"resume={dirs[algo]}"]
+        else:
+            cmd = [sys.executable, "-m", "experiments.run", f"env={args.env}", f"algo={algo}",
+                   f"num_seeds={args.seeds}", f"total_steps={args.total_steps}",
+                   "progress=false", "tensorboard=false", "checkpoint_every=0",
+                   f"hydra.run.dir={dirs[algo]}", *args.set]
         while sum(p.poll() is None for p, _ in procs.values()) >= width:  # wait for a slot
             if time.monotonic() - start >= args.deadline:
                 break
@@ -106,7 +156,7 @@ def main(argv=None):
         out = open(os.path.join(dirs[algo], "stdout.txt"), "w")
         procs[algo] = (subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT),
                        time.monotonic())
-        print(f"started {algo}", flush=True)
+        print(f"{'resumed' if 'resume=' in cmd[-1] else 'started'} {algo}", flush=True)
     rows = []
     for algo, (proc, began) in procs.items():
         finished = _wait(proc, start + args.deadline)

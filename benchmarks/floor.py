@@ -6,7 +6,12 @@ and 10,000 sequential steps of the vmapped learners' actor updates. Each of thos
 here alone, inside a `lax.scan`/`fori_loop` exactly as train.py runs it; the floor of a generation
 is their sum. `throughput.py` shows each measured phase as a multiple of this floor.
 
+`--seeds N` measures every piece N seeds wide, as `jax.vmap(train)` runs it: the env step at batch
+N * (pop_size + num_eval_episodes), N critics per critic step, N * num_learners actors per actor
+step. That is the floor to hold an N-seed run against, not N times the one-seed floor.
+
     python -m benchmarks.floor --envs ant,halfcheetah,hopper --json out/floor.json
+    python -m benchmarks.floor --envs ant --seeds 1,10
 """
 
 from __future__ import annotations
@@ -61,29 +66,45 @@ def random_buffer(key, config: Config, obs_size: int, action_size: int) -> repla
     return replay.ReplayState(data=data, insert_pos=jnp.int32(0), size=jnp.int32(n))
 
 
-def learner_step_seconds(config: Config, obs_size: int, action_size: int, steps: int = 2000):
-    """Seconds per critic step and per vmapped actor step (num_learners actors), as in train.py."""
+def learner_step_seconds(config: Config, obs_size: int, action_size: int, steps: int = 2000,
+                         num_seeds: int = 1):
+    """Seconds per critic step and per vmapped actor step (num_learners actors), as in train.py.
+
+    With `num_seeds` > 1 every piece is vmapped over seeds as `jax.vmap(train)` runs it: that many
+    critics (each on its own buffer) per step, and num_seeds * num_learners actors.
+    """
     key = jax.random.key(0)
     actor, critic_net = make_actor(config, action_size), make_critic(config)
     td3 = make_td3(config, actor, critic_net)
-    buffer = random_buffer(key, config, obs_size, action_size)
+    seed_keys = jax.random.split(key, num_seeds)
+    buffers = jax.jit(jax.vmap(lambda k: random_buffer(k, config, obs_size, action_size)))(
+        seed_keys)  # every leaf [num_seeds, buffer_size, ...]
     obs, act = jnp.zeros((obs_size,)), jnp.zeros((action_size,))
-    actor_params = actor.init(key, obs)
-    learners = jax.vmap(lambda k: actor.init(k, obs))(jax.random.split(key, config.num_learners))
-    critic = td3.init_critic(critic_net.init(key, obs, act))
+
+    def init_seed(k):
+        k_actor, k_learners, k_critic = jax.random.split(k, 3)
+        learners = jax.vmap(lambda k: actor.init(k, obs))(
+            jax.random.split(k_learners, config.num_learners))
+        critic = td3.init_critic(critic_net.init(k_critic, obs, act))
+        return actor.init(k_actor, obs), learners, critic
+
+    actor_params, learners, critic = jax.jit(jax.vmap(init_seed))(seed_keys)
     num_steps = jnp.int32(steps)  # traced, as in train.py (a while loop, not a static scan)
 
-    critic_fn = jax.jit(
-        lambda c, n: train_lib.critic_block(td3, config, key, c, buffer, actor_params, n)[0]
-    )
-    actor_fn = jax.jit(
-        lambda a, n: jax.vmap(
-            lambda k, p: train_lib.actor_block(td3, config, k, p, critic.params, buffer, n)[0]
-        )(jax.random.split(key, config.num_learners), a)
-    )
+    def critic_seed(c, b, a, n):
+        return train_lib.critic_block(td3, config, key, c, b, a, n)[0]
+
+    def actor_seed(a, c, b, n):
+        keys = jax.random.split(key, config.num_learners)
+        return jax.vmap(
+            lambda k, p: train_lib.actor_block(td3, config, k, p, c, b, n)[0]
+        )(keys, a)
+
+    critic_fn = jax.jit(jax.vmap(critic_seed, in_axes=(0, 0, 0, None)))
+    actor_fn = jax.jit(jax.vmap(actor_seed, in_axes=(0, 0, 0, None)))
     empty_fn = jax.jit(lambda x, n: jax.lax.fori_loop(0, n, lambda i, x: x + 1.0, x))
-    critic_s = median_time(critic_fn, critic, num_steps, repeats=3) / steps
-    actor_s = median_time(actor_fn, learners, num_steps, repeats=3) / steps
+    critic_s = median_time(critic_fn, critic, buffers, actor_params, num_steps, repeats=3) / steps
+    actor_s = median_time(actor_fn, learners, critic.params, buffers, num_steps, repeats=3) / steps
     empty_s = median_time(empty_fn, jnp.zeros(()), num_steps, repeats=3) / steps
     return critic_s, actor_s, empty_s
 
@@ -95,33 +116,37 @@ def generation_floor(env_s: float, critic_s: float, actor_s: float, config: Conf
     return config.episode_length * env_s + critic_steps * critic_s + actor_steps * actor_s
 
 
-def measure(envs, backend: str, config: Config, parts=("env", "learner")) -> list[dict]:
+def measure(envs, backend: str, config: Config, parts=("env", "learner"),
+            seeds=(1,)) -> list[dict]:
     rows = []
-    batch = config.pop_size + config.num_eval_episodes
-    learner = None
-    for name in envs:
-        env = env_from_config(config.replace(env=name, backend=backend))
-        env_s = env_step_seconds(env, batch) if "env" in parts else float("nan")
-        if "learner" in parts and learner is None:  # the same sizes within a few inputs
-            learner = learner_step_seconds(config, observation_size(env), env.action_size)
-        critic_s, actor_s, empty_s = learner or (float("nan"),) * 3
-        actor_steps = config.pop_size * config.episode_length
-        rows.append({
-            "env": name,
-            "backend": backend,
-            "batch": batch,
-            "env_step_ms": 1e3 * env_s,
-            "critic_step_us": 1e6 * critic_s,
-            "actor_step_us": 1e6 * actor_s,
-            "empty_iter_us": 1e6 * empty_s,
-            "gen_floor_s": generation_floor(env_s, critic_s, actor_s, config, actor_steps),
-            "run_floor_s (1M)": generation_floor(env_s, critic_s, actor_s, config, actor_steps)
-            * config.total_steps / actor_steps,
-        })
+    learner = {}  # num_seeds -> (critic_s, actor_s, empty_s); the same sizes within a few inputs
+    for num_seeds in seeds:
+        batch = num_seeds * (config.pop_size + config.num_eval_episodes)
+        for name in envs:
+            env = env_from_config(config.replace(env=name, backend=backend))
+            env_s = env_step_seconds(env, batch) if "env" in parts else float("nan")
+            if "learner" in parts and num_seeds not in learner:
+                learner[num_seeds] = learner_step_seconds(
+                    config, observation_size(env), env.action_size, num_seeds=num_seeds)
+            critic_s, actor_s, empty_s = learner.get(num_seeds, (float("nan"),) * 3)
+            actor_steps = config.pop_size * config.episode_length
+            gen_floor = generation_floor(env_s, critic_s, actor_s, config, actor_steps)
+            rows.append({
+                "env": name,
+                "backend": backend,
+                "seeds": num_seeds,
+                "batch": batch,
+                "env_step_ms": 1e3 * env_s,
+                "critic_step_us": 1e6 * critic_s,
+                "actor_step_us": 1e6 * actor_s,
+                "empty_iter_us": 1e6 * empty_s,
+                "gen_floor_s": gen_floor,
+                "run_floor_s (1M)": gen_floor * config.total_steps / actor_steps,
+            })
     return rows
 
 
-COLUMNS = ["env", "backend", "batch", "env_step_ms", "critic_step_us", "actor_step_us",
+COLUMNS = ["env", "backend", "seeds", "batch", "env_step_ms", "critic_step_us", "actor_step_us",
            "empty_iter_us", "gen_floor_s", "run_floor_s (1M)"]
 
 
@@ -132,13 +157,16 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--loop-unroll", type=int, default=Config.loop_unroll,
                         help="gradient steps per loop iteration (default: the Config default)")
     parser.add_argument("--parts", default="env,learner")
+    parser.add_argument("--seeds", default="1",
+                        help="comma-separated num_seeds: every piece vmapped over that many seeds")
     return parser
 
 
 def main(argv=None):
     args = make_parser().parse_args(argv)
     config = Config(loop_unroll=args.loop_unroll, **parse_overrides(args.set))
-    rows = measure(args.envs.split(","), args.backend, config, args.parts.split(","))
+    rows = measure(args.envs.split(","), args.backend, config, args.parts.split(","),
+                   tuple(map(int, args.seeds.split(","))))
     print(header())
     print(f"loop_unroll={args.loop_unroll}")
     print(table(rows, COLUMNS))

@@ -30,7 +30,7 @@ JOBS = {  # name: benchmark module and its arguments (the JSON path is added)
     "flags": ["benchmarks.flags", "--envs", "ant", "--parallel"],
     "solver_hopper": ["benchmarks.mjx_solver", "--envs", "hopper"],
     "solver_halfcheetah": ["benchmarks.mjx_solver", "--envs", "halfcheetah"],
-    "throughput_ant": ["benchmarks.throughput", "--envs", "ant", "--seeds", "1,10",
+    "throughput_ant": ["benchmarks.throughput", "--envs", "ant", "--seeds", "1",
                        "--pops", "10,100,1000"],
     "throughput_hopper": ["benchmarks.throughput", "--envs", "hopper", "--seeds", "1,10",
                           "--generations", "1", "--repeats", "1", "--no-baseline"],
@@ -44,15 +44,20 @@ JOBS.update({  # long ones, each best run alone (--only NAME)
     "first_look_1M": ["benchmarks.first_look", "--env", "ant", "--total-steps", "1000000",
                       "--seeds", "1"],
     "solver_walker2d": ["benchmarks.mjx_solver", "--envs", "walker2d"],
+    # 10 seeds against a floor measured 10 seeds wide, with the per-phase breakdown at 10 seeds
+    "throughput_ant_seeds10": ["benchmarks.throughput", "--envs", "ant", "--seeds", "10",
+                               "--phase-seeds", "10", "--no-baseline"],
     "throughput_hopper_ls10": ["benchmarks.throughput", "--envs", "hopper", "--seeds", "1,10",
                                "--generations", "1", "--repeats", "1", "--no-baseline",
                                "--set", "solver_ls_iterations=10"],
 })
 # Issue 5's table (every algorithm, hopper, 200k counted steps, 3 seeds) in calls that fit the
 # device's 10-minute limit; each job stops its runs at 500 s and reports the steps they reached.
+# `--resume` with runs under ./runs (git-ignored: kept between calls on a warm device machine,
+# when the command runs from the repository root): calling a job again continues its runs.
 _HOPPER_TABLE = ["benchmarks.algorithms", "--env", "hopper", "--seeds", "3", "--total-steps",
-                 "200000", "--max-parallel", "2", "--deadline", "500", "--runs", "/tmp/algos",
-                 "--set", "solver_ls_iterations=10", "compile_cache=null", "--algos"]
+                 "200000", "--max-parallel", "2", "--deadline", "500", "--runs", "runs/algos",
+                 "--resume", "--set", "solver_ls_iterations=10", "compile_cache=null", "--algos"]
 JOBS.update({
     "algos_hopper_cem": [*_HOPPER_TABLE, "cem_td3,cem"],
     "algos_hopper_more": [*_HOPPER_TABLE, "cem_ddpg,multi_td3,erl"],

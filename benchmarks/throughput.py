@@ -7,6 +7,10 @@ episodes of the benchmark itself do. The replay buffer is pre-filled with random
 
     python -m benchmarks.throughput --envs ant,halfcheetah,hopper --seeds 1,10 --json out/tp.json
 
+Every row is held against the floor measured as wide as it runs (`benchmarks.floor`, `--seeds`):
+a 10-seed generation against a 10-seed floor. The per-phase breakdown runs for `--phase-seeds`
+(default 1), each phase vmapped over that many seeds.
+
 Scaling rows (`--pops 100,1000`) keep `num_learners=5` and time the phases that grow with the
 population (rollouts, buffer insert, CEM); the gradient phase does not depend on it.
 """
@@ -87,48 +91,49 @@ def end_to_end(config: Config, num_seeds: int, generations: int) -> dict:
     }
 
 
-def phases(config: Config, repeats: int = 3) -> dict:
-    """Seconds of each phase of one generation, each jitted alone (one seed)."""
+def phases(config: Config, repeats: int = 3, num_seeds: int = 1) -> dict:
+    """Seconds of each phase of one generation, each jitted alone, vmapped over `num_seeds`."""
     trainer = make_trainer(config)
     env, actor = trainer.env, trainer.actor
     key = jax.random.key(1)
-    state = jax.tree.map(lambda x: x[0], learning_state(trainer, config, key, 1))
+    state = learning_state(trainer, config, key, num_seeds)  # every leaf [num_seeds, ...]
+    keys = jax.random.split(key, num_seeds)
     cem = cem_lib.make_cem(config)
-    pop = locked_call(jax.jit(cem.ask), key, state.cem)
+    pop = locked_call(jax.jit(jax.vmap(cem.ask)), keys, state.cem)
     out = {}
 
-    play = jax.jit(lambda k, p, m: train_lib.play(config, env, actor, k, p, m))
-    out["rollouts_s"] = median_time(play, key, pop, state.cem.mean, repeats=repeats)
-    pop_eps, _ = locked_call(play, key, pop, state.cem.mean)
-    add = jax.jit(replay.add)
+    play = jax.jit(jax.vmap(lambda k, p, m: train_lib.play(config, env, actor, k, p, m)))
+    out["rollouts_s"] = median_time(play, keys, pop, state.cem.mean, repeats=repeats)
+    pop_eps, _ = locked_call(play, keys, pop, state.cem.mean)
+    add = jax.jit(jax.vmap(replay.add))
     out["buffer_add_s"] = median_time(add, state.replay, pop_eps.transitions, pop_eps.mask)
     fitness = pop_eps.episode_return
-    cem_fn = jax.jit(lambda k, s, f: (cem.ask(k, s), cem.tell(s, pop, f)))
-    out["cem_s"] = median_time(cem_fn, key, state.cem, fitness)
+    cem_fn = jax.jit(jax.vmap(lambda k, s, p, f: (cem.ask(k, s), cem.tell(s, p, f))))
+    out["cem_s"] = median_time(cem_fn, keys, state.cem, pop, fitness)
 
     if config.uses_critic:
         td3 = make_td3(config, actor, make_critic(config))
-        learners = jax.tree.map(lambda p: p[: config.num_learners], pop)
-        actor_steps = state.actor_steps
+        learners = jax.tree.map(lambda p: p[:, : config.num_learners], pop)
 
-        def critic_only(critic):
+        def critic_only(critic, buffer, learners, actor_steps):
             n = actor_steps // config.num_learners
 
             def block(c, inputs):
                 k, a = inputs
-                c, _ = train_lib.critic_block(td3, config, k, c, state.replay, a, n)
+                c, _ = train_lib.critic_block(td3, config, k, c, buffer, a, n)
                 return c, c.params
 
-            keys = jax.random.split(key, config.num_learners)
-            return jax.lax.scan(block, critic, (keys, learners))
+            return jax.lax.scan(block, critic, (jax.random.split(key, config.num_learners),
+                                                learners))
 
-        grad = jax.jit(
-            lambda k, c: train_lib.gradient_phase(
-                td3, config, k, learners, c, state.replay, actor_steps
-            )
-        )
-        out["critic_blocks_s"] = median_time(jax.jit(critic_only), state.critic, repeats=repeats)
-        out["gradient_phase_s"] = median_time(grad, key, state.critic, repeats=repeats)
+        def gradient(k, critic, buffer, learners, actor_steps):
+            return train_lib.gradient_phase(td3, config, k, learners, critic, buffer, actor_steps)
+
+        args = (state.critic, state.replay, learners, state.actor_steps)
+        out["critic_blocks_s"] = median_time(jax.jit(jax.vmap(critic_only)), *args,
+                                             repeats=repeats)
+        out["gradient_phase_s"] = median_time(jax.jit(jax.vmap(gradient)), keys, *args,
+                                              repeats=repeats)
         out["actor_blocks_s"] = out["gradient_phase_s"] - out["critic_blocks_s"]
     return out
 
@@ -196,6 +201,20 @@ def baseline(config: Config, episode_steps: int = 100, updates: int = 300) -> di
     }
 
 
+def phase_floors(config: Config, env, num_seeds: int) -> dict:
+    """The latency floor of each phase of a full-length generation, `num_seeds` vmapped."""
+    batch = num_seeds * (config.pop_size + config.num_eval_episodes)
+    env_s = env_step_seconds(env, batch)
+    critic_s, actor_s, _ = learner_step_seconds(config, observation_size(env), env.action_size,
+                                                num_seeds=num_seeds)
+    actor_steps = config.pop_size * config.episode_length
+    return {
+        "rollouts_s": config.episode_length * env_s,
+        "critic_blocks_s": actor_steps * critic_s,
+        "actor_blocks_s": actor_steps * actor_s,
+    }
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = benchmark_parser(__doc__)
     parser.add_argument("--envs", default="ant,halfcheetah,hopper")
@@ -206,6 +225,8 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per phase")
     parser.add_argument("--loop-unroll", type=int, default=Config.loop_unroll,
                         help="gradient steps per loop iteration (default: the Config default)")
+    parser.add_argument("--phase-seeds", default="1",
+                        help="num_seeds of the per-phase breakdown (each vmapped over seeds)")
     parser.add_argument("--no-phases", action="store_true")
     parser.add_argument("--no-baseline", action="store_true")
     return parser
@@ -215,21 +236,16 @@ def main(argv=None):
     args = make_parser().parse_args(argv)
     overrides = parse_overrides(args.set)
 
+    seeds = tuple(map(int, args.seeds.split(",")))
+    phase_seeds = tuple(map(int, args.phase_seeds.split(",")))
     rows, phase_rows, base_rows = [], [], []
     for name in args.envs.split(","):
         config = Config(env=name, backend=args.backend, loop_unroll=args.loop_unroll, **overrides)
         env = env_from_config(config)
-        env_s = env_step_seconds(env, config.pop_size + config.num_eval_episodes)
-        critic_s, actor_s, _ = learner_step_seconds(config, observation_size(env), env.action_size)
-        actor_steps = config.pop_size * config.episode_length
-        floor = {
-            "rollouts_s": config.episode_length * env_s,
-            "critic_blocks_s": actor_steps * critic_s,
-            "actor_blocks_s": actor_steps * actor_s,
-        }
-        for num_seeds in map(int, args.seeds.split(",")):
+        floors = {n: phase_floors(config, env, n) for n in sorted({*seeds, *phase_seeds})}
+        for num_seeds in seeds:
             r = end_to_end(config, num_seeds, args.generations)
-            floor_gen = sum(floor.values())
+            floor_gen = sum(floors[num_seeds].values())
             rows.append({"env": name, "seeds": num_seeds, "pop": config.pop_size, **r,
                          "gen_floor_s": floor_gen, "x_floor": r["gen_s"] / floor_gen})
             print(rows[-1], flush=True)
@@ -243,13 +259,13 @@ def main(argv=None):
                               "speedup_most_seeds": b["baseline_gen_s"] * mine[-1]["seeds"]
                               / mine[-1]["gen_s"]})
             print(base_rows[-1], flush=True)
-        if not args.no_phases:
-            p = phases(config, args.repeats)
-            row = {"env": name, "pop": config.pop_size}
+        for num_seeds in () if args.no_phases else phase_seeds:
+            p = phases(config, args.repeats, num_seeds)
+            row = {"env": name, "seeds": num_seeds, "pop": config.pop_size}
             for k, v in p.items():
                 row[k] = v
-                if k in floor:
-                    row[k.replace("_s", "_x_floor")] = v / floor[k]
+                if k in floors[num_seeds]:
+                    row[k.replace("_s", "_x_floor")] = v / floors[num_seeds][k]
             phase_rows.append(row)
             print(row, flush=True)
         for pop in map(int, args.pops.split(",")):
@@ -257,7 +273,7 @@ def main(argv=None):
                 continue
             big = config.replace(pop_size=pop, num_elites=pop // 2)
             p = phases(big.replace(num_learners=0, algo="cem"), args.repeats)
-            phase_rows.append({"env": name, "pop": pop, **p})
+            phase_rows.append({"env": name, "seeds": 1, "pop": pop, **p})
             print(phase_rows[-1], flush=True)
 
     print(header())
@@ -266,9 +282,9 @@ def main(argv=None):
                        "run_1M_s", "gen_floor_s", "x_floor"]))
     if phase_rows:
         print()
-        print(table(phase_rows, ["env", "pop", "rollouts_s", "rollouts_x_floor", "critic_blocks_s",
-                                 "critic_blocks_x_floor", "actor_blocks_s", "actor_blocks_x_floor",
-                                 "buffer_add_s", "cem_s"]))
+        print(table(phase_rows, ["env", "seeds", "pop", "rollouts_s", "rollouts_x_floor",
+                                 "critic_blocks_s", "critic_blocks_x_floor", "actor_blocks_s",
+                                 "actor_blocks_x_floor", "buffer_add_s", "cem_s"]))
     if base_rows:
         print()
         print(table(base_rows, ["env", "env_call_ms", "critic_call_us", "actor_call_us",

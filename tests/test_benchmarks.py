@@ -113,3 +113,87 @@ def test_every_suite_job_parses_and_names_real_fields(name):
         from benchmarks.algorithms import ALGOS
 
         assert set(args.algos.split(",")) <= set(ALGOS), f"job {name}: {args.algos}"
+
+
+_TINY_SET = ["episode_length=10", "actor_hidden=(16,)", "critic_hidden=(32,32)", "batch_size=16",
+             "buffer_size=1000", "num_eval_episodes=2", "start_steps=100", "total_steps=1000"]
+
+
+def test_throughput_compares_each_seed_count_with_its_own_floor(monkeypatch, capsys):
+    """The n-seed rows are divided by a floor measured n seeds wide (env batch and learners)."""
+    from benchmarks import throughput
+
+    env_batches, learner_seeds = [], []
+    real_env, real_learner = throughput.env_step_seconds, throughput.learner_step_seconds
+
+    def env_step_seconds(env, batch, steps=200):
+        env_batches.append(batch)
+        return real_env(env, batch, steps=5)
+
+    def learner_step_seconds(config, obs_size, action_size, steps=2000, num_seeds=1):
+        learner_seeds.append(num_seeds)
+        return real_learner(config, obs_size, action_size, steps=20, num_seeds=num_seeds)
+
+    monkeypatch.setattr(throughput, "env_step_seconds", env_step_seconds)
+    monkeypatch.setattr(throughput, "learner_step_seconds", learner_step_seconds)
+    throughput.main(["--envs", "toy", "--seeds", "1,2", "--phase-seeds", "2", "--pops", "10",
+                     "--generations", "1", "--repeats", "1", "--loop-unroll", "1",
+                     "--no-baseline", "--set", *_TINY_SET])
+    out = capsys.readouterr().out
+    assert sorted(env_batches) == [12, 24] and sorted(learner_seeds) == [1, 2]  # pop 10 + 2 evals
+    rows = [eval(line) for line in out.splitlines() if line.startswith("{'env'")]  # noqa: S307
+    e2e = {r["seeds"]: r for r in rows if "gen_s" in r}
+    (phase,) = [r for r in rows if "rollouts_s" in r]
+    assert set(e2e) == {1, 2} and phase["seeds"] == 2
+    for r in e2e.values():
+        assert r["x_floor"] == pytest.approx(r["gen_s"] / r["gen_floor_s"])
+    assert e2e[1]["gen_floor_s"] != e2e[2]["gen_floor_s"]  # two floors, not one reused
+    for part in ("rollouts", "critic_blocks", "actor_blocks"):
+        assert phase[f"{part}_x_floor"] > 0
+    assert phase["actor_blocks_s"] == pytest.approx(
+        phase["gradient_phase_s"] - phase["critic_blocks_s"])
+
+
+def test_floor_rows_name_their_seeds_and_batch():
+    from benchmarks import floor
+    from cemrl_jax import Config
+
+    config = Config(env="toy", loop_unroll=1, **parse_overrides(_TINY_SET))
+    rows = floor.measure(["toy"], "mjx", config, seeds=(1, 3))
+    assert [(r["seeds"], r["batch"]) for r in rows] == [(1, 12), (3, 36)]
+    for r in rows:
+        expected = floor.generation_floor(r["env_step_ms"] / 1e3, r["critic_step_us"] / 1e6,
+                                          r["actor_step_us"] / 1e6, config,
+                                          config.pop_size * config.episode_length)
+        assert r["gen_floor_s"] == pytest.approx(expected) and r["gen_floor_s"] > 0
+
+
+def test_algorithms_resume_continues_its_own_run_and_refuses_another(tmp_path, capsys):
+    """`--resume` picks up a run the directory holds; a run of other settings is an error."""
+    import json
+
+    from benchmarks import algorithms
+    from conftest import CLI_TINY_ARGS
+
+    skip = ("env=", "num_seeds=", "total_steps=", "checkpoint_every=")
+    tiny = [a for a in CLI_TINY_ARGS if not a.startswith(skip)]
+    def args(total_steps=600):
+        return ["--env", "toy_terminating", "--algos", "cem", "--seeds", "2", "--total-steps",
+                str(total_steps), "--runs", str(tmp_path), "--set", *tiny, "compile_cache=null"]
+
+    run_dir = tmp_path / "toy_terminating-cem"
+    assert not algorithms.saved_run(str(run_dir), {})  # nothing there yet
+
+    algorithms.main([*args(), "--json", str(tmp_path / "first.json")])
+    (first,) = json.load(open(tmp_path / "first.json"))["rows"]
+    assert first["finished"] and first["steps"] >= 600
+    assert algorithms.saved_run(str(run_dir), {"total_steps": 600, "compile_cache": None})
+
+    algorithms.main([*args(), "--resume", "--json", str(tmp_path / "again.json")])
+    (again,) = json.load(open(tmp_path / "again.json"))["rows"]
+    assert "resumed cem" in capsys.readouterr().out
+    assert again["finished"] and again["steps"] == first["steps"]  # continued, not retrained
+    assert again["curves"] == first["curves"]
+
+    with pytest.raises(ValueError, match="total_steps=600 .asked 900"):
+        algorithms.main([*args(total_steps=900), "--resume"])
