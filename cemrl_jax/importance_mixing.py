@@ -18,6 +18,10 @@ terms cancel), so nothing under- or overflows on ~1e5-dimensional genomes.
 The reference implementation pairs reused fitness with the wrong individuals and applies the
 mechanism to the learners too; we follow the paper: only CEM-only individuals enter the archive,
 and a reused individual keeps its own fitness and is neither simulated, counted nor re-stored.
+The next generation's gradient budget (`actor_steps`) is the steps actually simulated, so a
+generation that reuses individuals trains less; the reference's es_grad_im.py instead trains for
+`actor_steps + reused_steps` (and re-inserts the reused transitions), i.e. as if nothing had been
+reused. We keep the critic trained pro rata to new experience, as in every other generation.
 """
 
 from __future__ import annotations

@@ -308,12 +308,14 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
         )
 
     def step(state: TrainState) -> tuple[TrainState, Metrics]:
-        key, key_ask, key_grad, key_play = jax.random.split(state.key, 4)
+        # key_mix: its own stream (not derived from key_ask, which cem.ask splits: fold_in(k, i)
+        # can equal split(k, n)[i]).
+        key, key_ask, key_grad, key_play, key_mix = jax.random.split(state.key, 5)
         pop_params = cem.ask(key_ask, state.cem)  # every leaf [pop_size, ...]
         critic, buffer, metrics = state.critic, state.replay, {}
-        if mixing:  # its own key stream, so runs without mixing are unchanged
+        if mixing:
             pop_params, reused, old_fitness = mix_population(
-                config, jax.random.fold_in(key_ask, 1), state, pop_params, num_learners
+                config, key_mix, state, pop_params, num_learners
             )
 
         if uses_critic:

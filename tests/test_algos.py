@@ -33,7 +33,7 @@ CASES = {
     ),
     "td3": dict(total_steps=1_500, eval_every=70),  # rounds of 20 steps: every 4th evaluates
     "multi_td3": dict(total_steps=1_500, num_learners=3, eval_every=0),  # every round
-    "erl": dict(total_steps=4_000),
+    "erl": dict(total_steps=6_000),
 }
 SOLVED = 12.0  # mean final evaluation return over the seeds
 NUM_SEEDS = 2

@@ -172,8 +172,9 @@ def test_algorithms_resume_continues_its_own_run_and_refuses_another(tmp_path, c
     """`--resume` picks up a run the directory holds; a run of other settings is an error."""
     import json
 
-    from benchmarks import algorithms
     from conftest import CLI_TINY_ARGS
+
+    from benchmarks import algorithms
 
     skip = ("env=", "num_seeds=", "total_steps=", "checkpoint_every=")
     tiny = [a for a in CLI_TINY_ARGS if not a.startswith(skip)]

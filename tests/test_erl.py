@@ -278,3 +278,24 @@ def test_evolve_keeps_the_elite_and_mutates_the_rest():
     assert np.asarray(plan.is_elite).sum() == erl.num_elites(config) == 1
     unchanged = sum(any(np.array_equal(new_k[i], old_k[j]) for j in range(10)) for i in range(10))
     assert unchanged < config.pop_size  # mutation and crossover happened
+
+
+def test_learner_output_layer_starts_at_a_tenth():
+    """ERL's `Actor(args, init=True)`: output weight and bias x 0.1; hidden layers untouched."""
+    from cemrl_jax.networks import make_actor
+
+    config = tiny_config(algo="erl", actor_hidden=(16, 8))
+    actor = make_actor(config, 2)
+    params = actor.init(jax.random.key(0), jnp.zeros(3))
+    scaled = erl.scale_output_layer(params, len(config.actor_hidden))
+    mlp, new = params["params"]["MLP_0"], scaled["params"]["MLP_0"]
+    for name in ("TorchDense_0", "TorchDense_1"):
+        for leaf in ("kernel", "bias"):
+            np.testing.assert_array_equal(new[name][leaf], mlp[name][leaf])
+    for leaf in ("kernel", "bias"):
+        np.testing.assert_allclose(new["TorchDense_2"][leaf], 0.1 * mlp["TorchDense_2"][leaf])
+    state = erl.make_trainer(config).init(jax.random.key(1))
+    out = state.learner.params["params"]["MLP_0"]["TorchDense_2"]["kernel"]
+    pop_out = state.pop["params"]["MLP_0"]["TorchDense_2"]["kernel"]
+    bound = 1 / np.sqrt(8)  # PyTorch's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
+    assert np.abs(out).max() <= 0.1 * bound < np.abs(pop_out).max()  # learner scaled, pop. not

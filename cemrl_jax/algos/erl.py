@@ -38,6 +38,16 @@ generation, as evaluated; the initial individual 0 in the first generation) mean
 `num_eval_episodes` (their "test score", over 5 episodes), logged against `eval_env_steps` = the
 counted steps before this generation. `policy_params` (what a runner deploys) is the champion.
 Noisy actions are clipped to [-1, 1] (their code passes them unclipped to a normalising wrapper).
+The learner's output layer starts at 0.1x the default initialisation (their `init=True`); the
+population's actors start at the default.
+
+Deliberate differences from their code, besides the critic above: an episode cut by the time limit
+is stored as not done (their gym `done` is also true at the time limit, so their DDPG does not
+bootstrap there), as in every algorithm here, so that the comparisons measure the algorithms and
+not the handling of truncation; `layer_norm: true` (their actor's LayerNorm on both hidden
+layers) also puts a Flax LayerNorm after both hidden layers of the critic we use (theirs has one,
+after the second), and Flax's LayerNorm divides by sqrt(var + 1e-6) where theirs divides by
+(unbiased std + 1e-6).
 """
 
 from __future__ import annotations
@@ -121,6 +131,20 @@ def evolve(key: jax.Array, config: Config, pop: Params, fitness: jax.Array):
     return ga.apply_plan(key_apply, pop, plan, config.erl_mutation_prob, mutation), plan
 
 
+def scale_output_layer(params: Params, num_hidden: int, factor: float = 0.1) -> Params:
+    """The output layer's kernel and bias times `factor`, as ERL builds its learner.
+
+    Their `Actor(args, init=True)` (core/ddpg.py) does `w_out.weight.data.mul_(0.1)` and
+    `w_out.bias.data.mul_(0.1)`; the population's actors keep the default initialisation.
+    """
+    out = f"TorchDense_{num_hidden}"  # the MLP's last layer (networks.MLP)
+
+    def scale(path, x):
+        return factor * x if any(getattr(k, "key", None) == out for k in path) else x
+
+    return jax.tree_util.tree_map_with_path(scale, params)
+
+
 def make_trainer(config: Config) -> Trainer:
     """Pure `init(key)` and `step(state)` (one generation) of ERL, for one seed."""
     env, obs_size, action_size, actor, critic_net, td3 = common.setup(config)  # DDPG losses
@@ -132,7 +156,7 @@ def make_trainer(config: Config) -> Trainer:
         key, key_pop, key_learner, key_critic = jax.random.split(key, 4)
         dummy_obs, dummy_action = jnp.zeros((obs_size,)), jnp.zeros((action_size,))
         pop = jax.vmap(lambda k: actor.init(k, dummy_obs))(jax.random.split(key_pop, pop_size))
-        learner = actor.init(key_learner, dummy_obs)
+        learner = scale_output_layer(actor.init(key_learner, dummy_obs), len(config.actor_hidden))
         zero = jnp.zeros((), jnp.int32)
         return ERLState(
             pop=pop,
