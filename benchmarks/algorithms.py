@@ -101,7 +101,7 @@ def saved_run(run_dir: str, expected: dict) -> bool:
     compared.
     """
     from cemrl_jax.checkpoint import Checkpointer
-    from experiments.runner import read_run_config
+    from experiments.runner import config_changes, read_run_config
 
     checkpoints = os.path.join(run_dir, "checkpoints")
     if not os.path.isdir(checkpoints) or not os.listdir(checkpoints):
@@ -113,17 +113,11 @@ def saved_run(run_dir: str, expected: dict) -> bool:
     finally:
         checkpointer.close()
     saved = read_run_config(run_dir)
-    values = {**saved["config"], **saved["runner"]}
-    differ = [f"{k}={values[k]!r} (asked {v!r})" for k, v in expected.items()
-              if k in values and _norm(values[k]) != _norm(v)]
+    differ = config_changes({**saved["config"], **saved["runner"]}, expected)
     if differ:
         raise ValueError(f"--resume: {run_dir} holds another run: {', '.join(differ)}; "
                          "remove it or choose another --runs")
     return True
-
-
-def _norm(value):
-    return list(value) if isinstance(value, tuple) else value
 
 
 def main(argv=None):

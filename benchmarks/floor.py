@@ -109,11 +109,21 @@ def learner_step_seconds(config: Config, obs_size: int, action_size: int, steps:
     return critic_s, actor_s, empty_s
 
 
+def phase_floors(env_s: float, critic_s: float, actor_s: float, config: Config,
+                 actor_steps: int) -> dict[str, float]:
+    """Seconds of the latency floor of each phase of a generation with `actor_steps` steps."""
+    critic_steps = (actor_steps // config.num_learners) * config.num_learners
+    return {
+        "rollouts_s": config.episode_length * env_s,
+        "critic_blocks_s": critic_steps * critic_s,
+        "actor_blocks_s": actor_steps * actor_s,
+    }
+
+
 def generation_floor(env_s: float, critic_s: float, actor_s: float, config: Config,
                      actor_steps: int) -> float:
     """Seconds of the latency floor of one generation with `actor_steps` gradient steps."""
-    critic_steps = (actor_steps // config.num_learners) * config.num_learners
-    return config.episode_length * env_s + critic_steps * critic_s + actor_steps * actor_s
+    return sum(phase_floors(env_s, critic_s, actor_s, config, actor_steps).values())
 
 
 def measure(envs, backend: str, config: Config, parts=("env", "learner"),

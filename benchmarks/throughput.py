@@ -34,7 +34,12 @@ from benchmarks.common import (
     timed_compile,
     write_json,
 )
-from benchmarks.floor import env_step_seconds, learner_step_seconds, random_buffer
+from benchmarks.floor import (
+    env_step_seconds,
+    learner_step_seconds,
+    phase_floors,
+    random_buffer,
+)
 from cemrl_jax import Config, make_trainer, replay
 from cemrl_jax import cem as cem_lib
 from cemrl_jax import train as train_lib
@@ -201,18 +206,13 @@ def baseline(config: Config, episode_steps: int = 100, updates: int = 300) -> di
     }
 
 
-def phase_floors(config: Config, env, num_seeds: int) -> dict:
-    """The latency floor of each phase of a full-length generation, `num_seeds` vmapped."""
+def measured_floors(config: Config, env, num_seeds: int) -> dict:
+    """`floor.phase_floors` of a full-length generation, measured `num_seeds` wide."""
     batch = num_seeds * (config.pop_size + config.num_eval_episodes)
     env_s = env_step_seconds(env, batch)
     critic_s, actor_s, _ = learner_step_seconds(config, observation_size(env), env.action_size,
                                                 num_seeds=num_seeds)
-    actor_steps = config.pop_size * config.episode_length
-    return {
-        "rollouts_s": config.episode_length * env_s,
-        "critic_blocks_s": actor_steps * critic_s,
-        "actor_blocks_s": actor_steps * actor_s,
-    }
+    return phase_floors(env_s, critic_s, actor_s, config, config.pop_size * config.episode_length)
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -242,7 +242,7 @@ def main(argv=None):
     for name in args.envs.split(","):
         config = Config(env=name, backend=args.backend, loop_unroll=args.loop_unroll, **overrides)
         env = env_from_config(config)
-        floors = {n: phase_floors(config, env, n) for n in sorted({*seeds, *phase_seeds})}
+        floors = {n: measured_floors(config, env, n) for n in sorted({*seeds, *phase_seeds})}
         for num_seeds in seeds:
             r = end_to_end(config, num_seeds, args.generations)
             floor_gen = sum(floors[num_seeds].values())

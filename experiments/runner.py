@@ -304,7 +304,9 @@ def _describe_nonfinite(mask: int) -> list[str]:
     return list(describe(mask)) or [f"bitmask {mask:#x}"]
 
 
-def _config_changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+def config_changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """`"key old -> new"` for every key of `new` that `old` holds with another value."""
+
     def norm(v):
         return list(v) if isinstance(v, tuple | list) else v
 
@@ -391,7 +393,7 @@ class Runner:
                 f"resume={self.run_dir}: no complete checkpoint in {self.checkpointer.directory}"
             )
         saved = self.checkpointer.read_meta(latest)["user"]
-        changes = _config_changes(saved["config"], self.config.to_dict())
+        changes = config_changes(saved["config"], self.config.to_dict())
         if saved["seeds"] != self.seeds:
             raise ValueError(
                 f"cannot resume: the run trains seeds {saved['seeds']}, not {self.seeds}"

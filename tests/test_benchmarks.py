@@ -196,5 +196,5 @@ def test_algorithms_resume_continues_its_own_run_and_refuses_another(tmp_path, c
     assert again["finished"] and again["steps"] == first["steps"]  # continued, not retrained
     assert again["curves"] == first["curves"]
 
-    with pytest.raises(ValueError, match="total_steps=600 .asked 900"):
+    with pytest.raises(ValueError, match="total_steps 600 -> 900"):
         algorithms.main([*args(total_steps=900), "--resume"])
