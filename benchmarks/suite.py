@@ -50,14 +50,20 @@ JOBS.update({  # long ones, each best run alone (--only NAME)
     "throughput_hopper_ls10": ["benchmarks.throughput", "--envs", "hopper", "--seeds", "1,10",
                                "--generations", "1", "--repeats", "1", "--no-baseline",
                                "--set", "solver_ls_iterations=10"],
+    "throughput_halfcheetah_ls10": ["benchmarks.throughput", "--envs", "halfcheetah", "--seeds",
+                                    "1,10", "--generations", "1", "--repeats", "1",
+                                    "--no-baseline", "--set", "solver_ls_iterations=10"],
 })
 # Issue 5's table (every algorithm, hopper, 200k counted steps, 3 seeds) in calls that fit the
 # device's 10-minute limit; each job stops its runs at 500 s and reports the steps they reached.
 # `--resume` with runs under ./runs (git-ignored: kept between calls on a warm device machine,
-# when the command runs from the repository root): calling a job again continues its runs.
+# when the command runs from the repository root): calling a job again continues its runs. Their
+# compilation cache lies there too, so a resumed run loads its programs instead of compiling again
+# (the first call's compile_s is a real compile; the JSON sums compile_s over calls).
 _HOPPER_TABLE = ["benchmarks.algorithms", "--env", "hopper", "--seeds", "3", "--total-steps",
                  "200000", "--max-parallel", "2", "--deadline", "500", "--runs", "runs/algos",
-                 "--resume", "--set", "solver_ls_iterations=10", "compile_cache=null", "--algos"]
+                 "--resume", "--set", "solver_ls_iterations=10",
+                 f"compile_cache={os.path.abspath('runs/algos/xla')}", "--algos"]
 JOBS.update({
     "algos_hopper_cem": [*_HOPPER_TABLE, "cem_td3,cem"],
     "algos_hopper_more": [*_HOPPER_TABLE, "cem_ddpg,multi_td3,erl"],
