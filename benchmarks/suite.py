@@ -55,20 +55,19 @@ JOBS.update({  # long ones, each best run alone (--only NAME)
                                     "--no-baseline", "--set", "solver_ls_iterations=10"],
 })
 # Issue 5's table (every algorithm, hopper, 200k counted steps, 3 seeds) in calls that fit the
-# device's 10-minute limit; each job stops its runs at 500 s and reports the steps they reached.
+# device's 10-minute limit: one job per algorithm, alone on the card (processes sharing one GPU
+# take turns: on 2026-12-14 CEM-TD3 did 62.6k steps in 121 s alone, 98.9k in 410 s beside CEM), so
+# each row's wall-clock is its own. Each job stops its run at 500 s and reports the steps reached.
 # `--resume` with runs under ./runs (git-ignored: kept between calls on a warm device machine,
-# when the command runs from the repository root): calling a job again continues its runs. Their
+# when the command runs from the repository root): calling a job again continues its run. The
 # compilation cache lies there too, so a resumed run loads its programs instead of compiling again
 # (the first call's compile_s is a real compile; the JSON sums compile_s over calls).
 _HOPPER_TABLE = ["benchmarks.algorithms", "--env", "hopper", "--seeds", "3", "--total-steps",
-                 "200000", "--max-parallel", "2", "--deadline", "500", "--runs", "runs/algos",
+                 "200000", "--max-parallel", "1", "--deadline", "500", "--runs", "runs/algos",
                  "--resume", "--set", "solver_ls_iterations=10",
                  f"compile_cache={os.path.abspath('runs/algos/xla')}", "--algos"]
-JOBS.update({
-    "algos_hopper_cem": [*_HOPPER_TABLE, "cem_td3,cem"],
-    "algos_hopper_more": [*_HOPPER_TABLE, "cem_ddpg,multi_td3,erl"],
-    "algos_hopper_td3": [*_HOPPER_TABLE, "td3"],
-})
+JOBS.update({f"algos_hopper_{algo}": [*_HOPPER_TABLE, algo]  # TD3 needs two calls
+             for algo in ("cem_td3", "td3", "cem_ddpg", "erl", "multi_td3", "cem")})
 
 
 def make_parser() -> argparse.ArgumentParser:

@@ -242,7 +242,11 @@ def main(argv=None):
     for name in args.envs.split(","):
         config = Config(env=name, backend=args.backend, loop_unroll=args.loop_unroll, **overrides)
         env = env_from_config(config)
-        floors = {n: measured_floors(config, env, n) for n in sorted({*seeds, *phase_seeds})}
+        floors = {}
+        for n in sorted({*seeds, *phase_seeds}):
+            floors[n] = measured_floors(config, env, n)
+            print({"env": name, "floor_seeds": n,  # printed now: kept if the job is stopped
+                   **{k.replace("_s", "_floor_s"): v for k, v in floors[n].items()}}, flush=True)
         for num_seeds in seeds:
             r = end_to_end(config, num_seeds, args.generations)
             floor_gen = sum(floors[num_seeds].values())
