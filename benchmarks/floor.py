@@ -109,6 +109,11 @@ def learner_step_seconds(config: Config, obs_size: int, action_size: int, steps:
     return critic_s, actor_s, empty_s
 
 
+def env_batch(config: Config, num_seeds: int = 1) -> int:
+    """Envs in one physics step of a generation's rollout: population and evaluation, every seed."""
+    return num_seeds * (config.pop_size + config.num_eval_episodes)
+
+
 def phase_floors(env_s: float, critic_s: float, actor_s: float, config: Config,
                  actor_steps: int) -> dict[str, float]:
     """Seconds of the latency floor of each phase of a generation with `actor_steps` steps."""
@@ -131,7 +136,7 @@ def measure(envs, backend: str, config: Config, parts=("env", "learner"),
     rows = []
     learner = {}  # num_seeds -> (critic_s, actor_s, empty_s); the same sizes within a few inputs
     for num_seeds in seeds:
-        batch = num_seeds * (config.pop_size + config.num_eval_episodes)
+        batch = env_batch(config, num_seeds)
         for name in envs:
             env = env_from_config(config.replace(env=name, backend=backend))
             env_s = env_step_seconds(env, batch) if "env" in parts else float("nan")

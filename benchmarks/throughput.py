@@ -35,6 +35,7 @@ from benchmarks.common import (
     write_json,
 )
 from benchmarks.floor import (
+    env_batch,
     env_step_seconds,
     learner_step_seconds,
     phase_floors,
@@ -208,8 +209,7 @@ def baseline(config: Config, episode_steps: int = 100, updates: int = 300) -> di
 
 def measured_floors(config: Config, env, num_seeds: int) -> dict:
     """`floor.phase_floors` of a full-length generation, measured `num_seeds` wide."""
-    batch = num_seeds * (config.pop_size + config.num_eval_episodes)
-    env_s = env_step_seconds(env, batch)
+    env_s = env_step_seconds(env, env_batch(config, num_seeds))
     critic_s, actor_s, _ = learner_step_seconds(config, observation_size(env), env.action_size,
                                                 num_seeds=num_seeds)
     return phase_floors(env_s, critic_s, actor_s, config, config.pop_size * config.episode_length)
