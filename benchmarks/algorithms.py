@@ -153,9 +153,14 @@ def main(argv=None):
         print(f"{'resumed' if 'resume=' in cmd[-1] else 'started'} {algo}", flush=True)
     rows = []
     for algo, (proc, began) in procs.items():
-        finished = _wait(proc, start + args.deadline)
-        rows.append({"algo": algo, "finished": finished, "exit": proc.returncode,
-                     "process_s": time.monotonic() - began, **summarize(dirs[algo])})
+        stopped = _wait(proc, start + args.deadline)
+        rows.append({"algo": algo, "finished": not stopped and proc.returncode == 0,
+                     "exit": proc.returncode, "process_s": time.monotonic() - began,
+                     **summarize(dirs[algo])})
+        if not stopped and proc.returncode != 0:  # failed by itself: say why, here
+            rows[-1]["error"] = _tail(os.path.join(dirs[algo], "stdout.txt"))
+            print(f"{algo} failed (exit {proc.returncode}); its output ends:\n"
+                  f"{rows[-1]['error']}", flush=True)
         print(rows[-1], flush=True)
     print(f"env={args.env} seeds={args.seeds} total_steps={args.total_steps} "
           f"at_once={width} set={' '.join(args.set)}")
@@ -166,11 +171,21 @@ def main(argv=None):
                   default=str)
 
 
+def _tail(path: str, lines: int = 15) -> str:
+    """The last `lines` lines of a text file ('' if it is missing)."""
+    if not os.path.exists(path):
+        return ""
+    with open(path, errors="replace") as f:
+        return "".join(f.readlines()[-lines:]).rstrip()
+
+
 def _wait(proc, deadline: float) -> bool:
-    """Waits for `proc` until `deadline`; then SIGTERM (the runner saves), then SIGKILL."""
+    """Waits for `proc` until `deadline`; then SIGTERM (the runner saves), then SIGKILL.
+
+    Returns True if the deadline stopped it, False if it ended by itself."""
     try:
         proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-        return proc.returncode == 0
+        return False
     except subprocess.TimeoutExpired:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -178,7 +193,7 @@ def _wait(proc, deadline: float) -> bool:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-        return False
+        return True
 
 
 def _print_table(rows) -> None:

@@ -198,3 +198,18 @@ def test_algorithms_resume_continues_its_own_run_and_refuses_another(tmp_path, c
 
     with pytest.raises(ValueError, match="total_steps 600 -> 900"):
         algorithms.main([*args(total_steps=900), "--resume"])
+
+
+def test_algorithms_reports_why_a_run_failed(tmp_path, capsys):
+    """A runner that fails by itself (here: an unknown config key) has its error in the row."""
+    import json
+
+    from benchmarks import algorithms
+
+    algorithms.main(["--env", "toy", "--algos", "cem", "--seeds", "1", "--total-steps", "100",
+                     "--runs", str(tmp_path), "--set", "no_such_key=1",
+                     "--json", str(tmp_path / "rows.json")])
+    (row,) = json.load(open(tmp_path / "rows.json"))["rows"]
+    assert not row["finished"] and row["exit"] != 0
+    assert "no_such_key" in row["error"]
+    assert "cem failed" in capsys.readouterr().out
