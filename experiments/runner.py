@@ -49,6 +49,7 @@ EXIT_NONFINITE = 3  # a generation produced NaN/inf: stopped, the bad state was 
 
 CONFIG_FILE = "config.yaml"
 DEFAULT_COMPILE_CACHE = "~/.cache/cemrl_jax/xla"
+RETIRE_REMAINING = 0.1  # finished seeds leave the batch while another has > 10% of its steps to go
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,7 @@ class RunOptions:
     wandb_entity: str | None = None
     deterministic: bool = False  # --xla_gpu_deterministic_ops=true (set before JAX starts)
     compile_cache: str | None = DEFAULT_COMPILE_CACHE  # JAX's persistent compilation cache
+    retire_seeds: bool = True  # a finished seed leaves the vmapped batch (Runner._retire_finished)
 
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
@@ -352,9 +354,7 @@ class Runner:
         self.trainer = make_trainer(config)  # builds the environment; checks one seed fits
         self.env = self.trainer.env
         self.obs_size = self.trainer.obs_size
-        self.need = check_fits(
-            config, self.obs_size, self.env.action_size, options.num_seeds
-        )
+        self.need = check_fits(config, self.obs_size, self.env.action_size, options.num_seeds)
         self._announce()
         self.keys = jax.vmap(jax.random.key)(jnp.asarray(self.seeds, dtype=jnp.uint32))
         self.init = jax.jit(jax.vmap(self.trainer.init))
@@ -371,7 +371,9 @@ class Runner:
         self.wall_before = 0.0  # wall-clock of earlier sessions of a resumed run
         self.started = time.monotonic()
         self.last_checkpoint: int | None = None
-        self.state = None
+        self.state = None  # the seeds in `active`, stacked on a leading axis
+        self.active = list(range(len(self.seeds)))  # indices into seeds of the rows of state
+        self.retired: dict[int, Any] = {}  # index into seeds -> the state of a finished seed
         try:
             latest = self.checkpointer.latest()
             if resume:
@@ -442,9 +444,8 @@ class Runner:
         if self.state is None:
             self.state = self.init(self.keys)
         init_time = time.monotonic() - start
-        driver = make_driver(self.options, self.trainer)
-        self.budget = jnp.asarray(self.config.total_steps, jnp.int32)
-        step = driver.lower(self.state, self.budget).compile()
+        self._retire_finished()  # a resumed run whose fast seeds are done compiles for the rest
+        step = self._lower()
         step_time = time.monotonic() - start - init_time
         chunk = self.options.chunk
         parts = ([f"init {init_time:.1f} s"] if not self.resume else []) + [
@@ -452,6 +453,57 @@ class Runner:
         ]
         log.info(f"compiled in {init_time + step_time:.1f} s ({', '.join(parts)})")
         return step
+
+    def _lower(self):
+        driver = make_driver(self.options, self.trainer)
+        self.budget = jnp.asarray(self.config.total_steps, jnp.int32)
+        return driver.lower(self.state, self.budget).compile()
+
+    def _retire_finished(self) -> bool:
+        """Takes the seeds that reached total_steps out of the vmapped batch; True if it did.
+
+        Under vmap a finished seed's generation still runs (its result is then discarded), and a
+        generation lasts as long as its slowest seed's: TD3's seeds, whose episodes differ in
+        length, drift apart by tens of thousands of steps, and the last one would go on paying for
+        the others' episodes and updates. Retiring costs one compilation for the smaller batch, so
+        it happens only while a remaining seed has more than RETIRE_REMAINING of total_steps to
+        go. A retired seed's state waits, unchanged, for the checkpoints (`_full_state`).
+        """
+        total = self.config.total_steps
+        finished = [i for i in self.active if self.total_steps[i] >= total]
+        running = [i for i in self.active if self.total_steps[i] < total]
+        behind = total - min((self.total_steps[i] for i in running), default=total)
+        if not (self.options.retire_seeds and finished and behind > RETIRE_REMAINING * total):
+            return False
+        for i in finished:
+            row = self.active.index(i)
+            self.retired[i] = jax.tree.map(lambda x, row=row: x[row], self.state)
+        rows = np.array([self.active.index(i) for i in running])
+        self.state = jax.tree.map(lambda x: x[rows], self.state)
+        self.active = running
+
+        def names(indices):
+            return (
+                "seed"
+                + "s" * (len(indices) > 1)
+                + " "
+                + ", ".join(str(self.seeds[i]) for i in indices)
+            )
+
+        log.info(
+            f"{names(finished)} reached {total:,} steps: compiling for {names(running)} alone "
+            f"({int(behind):,} steps to go)"
+        )
+        return True
+
+    def _full_state(self):
+        """The state of every seed, in the order of `seeds` (retired ones included)."""
+        if not self.retired:
+            return self.state
+        by_index = dict(self.retired)
+        for row, i in enumerate(self.active):
+            by_index[i] = jax.tree.map(lambda x, row=row: x[row], self.state)
+        return jax.tree.map(lambda *xs: jnp.stack(xs), *(by_index[i] for i in sorted(by_index)))
 
     # --- the loop ------------------------------------------------------------------------------
 
@@ -493,14 +545,14 @@ class Runner:
     def _loop(self, step, stop: StopRequest, progress: Progress) -> int:
         while not self.done and stop.signum is None:
             self.state, metrics, prog = step(self.state, self.budget)
-            metrics, prog = jax.device_get((metrics, prog))
+            metrics, prog = jax.device_get((metrics, prog))  # leaves [len(active), chunk]
             rows = self._rows(metrics)
             if self.logger is None:
                 self.columns = order_columns(list(rows[0]))
                 self.logger = self._make_logger()
             self.logger.log(rows)
-            self.total_steps = prog["total_steps"].astype(np.int64)
-            self.generation = int(prog["generation"].max())
+            self.total_steps[self.active] = prog["total_steps"]
+            self.generation = int(prog["generation"].max())  # an active seed ran every call
             bad = next((r for r in rows if int(r.get("nonfinite", 0)) != 0), None)
             if bad is not None:
                 self._report_nonfinite(bad)
@@ -509,6 +561,10 @@ class Runner:
             for row in rows:
                 self.returns[row["seed"]] = float(row.get("eval_return", math.nan))
             progress.update(self.total_steps.tolist(), self.generation, self.mean_return)
+            if not self.done and self._retire_finished():
+                start = time.monotonic()
+                step = self._lower()
+                log.info(f"compiled in {time.monotonic() - start:.1f} s")
             every = self.options.checkpoint_every  # at multiples of it, also after a resume
             if (
                 every
@@ -549,8 +605,9 @@ class Runner:
         wall = round(self.wall_time, 3)
         rows = []
         for j in range(self.options.chunk):
-            for i, seed in enumerate(self.seeds):
+            for i, index in enumerate(self.active):
                 if metrics["active"][i, j]:
+                    seed = self.seeds[index]
                     row = {"seed": seed, "wall_time": wall}
                     row.update({k: v[i, j] for k, v in metrics.items() if k != "active"})
                     rows.append(row)
@@ -608,14 +665,15 @@ class Runner:
             "total_steps": [int(x) for x in self.total_steps],
             "cemrl_jax": cemrl_jax.__version__,
         }
-        self.checkpointer.save(self.generation, self.state, arrays, meta)
+        state = self._full_state()
+        self.checkpointer.save(self.generation, state, arrays, meta)
         self.last_checkpoint = self.generation
-        self._save_policy()
+        self._save_policy(state)
         if self.logger is not None:
             self.logger.flush()
 
-    def _save_policy(self) -> None:
-        params = _policy_params(self.state)
+    def _save_policy(self, state=None) -> None:
+        params = _policy_params(self._full_state() if state is None else state)
         if params is None:
             log.warning(f"warning: algo={self.config.algo} exposes no policy; none saved")
             return
