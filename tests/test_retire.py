@@ -1,5 +1,6 @@
 """Retiring finished seeds: a seed that reached total_steps leaves the vmapped batch, and the run's
-metrics, checkpoint and policy are those of a run that kept every seed in the batch to the end.
+metrics, checkpoint and policy are those of a run that kept every seed in the batch to the end,
+and a run resumed after a retirement retires again before compiling and ends bit for bit the same.
 
 TD3 on `toy_edge` (episodes of 1 to 6 steps, one episode a generation): the two seeds cross the
 budget generations apart. RETIRE_REMAINING is lowered to 0 so that any gap retires a seed.
@@ -9,10 +10,13 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import re
+import shutil
 
 import jax
 import numpy as np
+import pytest
 from conftest import TINY
 
 from cemrl_jax import Config
@@ -30,21 +34,56 @@ CONFIG = Config(
 )
 
 
-def train(tmp_path, name, retire, monkeypatch, caplog):
+RESUME_FROM = 2  # generations after the retirement: the resumed run starts from that checkpoint
+
+
+class LogText(logging.Handler):
+    def __init__(self):
+        super().__init__(logging.INFO)
+        self.lines = []
+
+    def emit(self, record):
+        self.lines.append(record.getMessage())
+
+
+def train(run_dir, retire, resume=False):
+    """Runs CONFIG (2 seeds, a checkpoint every generation, all kept); returns the log text."""
     from experiments import runner
 
-    monkeypatch.setattr(runner, "RETIRE_REMAINING", 0.0)
     options = runner.RunOptions(
         num_seeds=2,
-        checkpoint_every=0,
+        checkpoint_every=1,
+        keep_checkpoints=1000,
+        async_checkpoint=False,
         tensorboard=False,
         compile_cache=None,
         retire_seeds=retire,
     )
-    caplog.clear()
-    with caplog.at_level("INFO"):
-        assert runner.run(CONFIG, options, tmp_path / name) == runner.EXIT_OK
-    return tmp_path / name, caplog.text
+    handler, root = LogText(), logging.getLogger()
+    root.addHandler(handler)
+    level = root.level
+    root.setLevel(logging.INFO)
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(runner, "RETIRE_REMAINING", 0.0)
+            assert runner.run(CONFIG, options, run_dir, resume=resume) == runner.EXIT_OK
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(level)
+    return "\n".join(handler.lines)
+
+
+@pytest.fixture(scope="module")
+def retired(tmp_path_factory):
+    """(run dir, log, the seed that finished first, the other, the generation it retired at)."""
+    run_dir = tmp_path_factory.mktemp("retire") / "retired"
+    log = train(run_dir, retire=True)
+    match = re.search(r"seed (\d) reached 240 steps: compiling for seed (\d) alone", log)
+    assert match, log
+    first, last = match.groups()
+    header, *rows = rows_without_wall_time(run_dir)
+    retired_at = max(int(r[header.index("generation")]) for r in rows if r[0] == first)
+    return run_dir, log, first, last, retired_at
 
 
 def rows_without_wall_time(run_dir):
@@ -74,23 +113,19 @@ def as_arrays(tree):
     return [host(x) for x in jax.tree.leaves(tree)]
 
 
-def test_a_retired_seed_changes_nothing_but_the_batch(tmp_path, monkeypatch, caplog):
+def test_a_retired_seed_changes_nothing_but_the_batch(tmp_path, retired):
     """Until the retirement both runs are the same program: bit for bit the same rows. After it,
     the last seed runs in a batch of one, which rounds differently in the last bit (XLA's CPU
     kernels depend on the batch size), so its rows and state agree to float32 rounding; the
     retired seed's state is restored exactly, in its place."""
-    retired, log = train(tmp_path, "retired", True, monkeypatch, caplog)
-    match = re.search(r"seed (\d) reached 240 steps: compiling for seed (\d) alone", log)
-    assert match, log
-    done_first, last = match.groups()
-    kept, log_kept = train(tmp_path, "kept", False, monkeypatch, caplog)
-    assert "compiling for" not in log_kept
+    run_dir, _, done_first, last, retired_at = retired
+    kept = tmp_path / "kept"
+    assert "compiling for" not in train(kept, retire=False)
 
-    header, *rows = rows_without_wall_time(retired)
+    header, *rows = rows_without_wall_time(run_dir)
     header_kept, *rows_kept = rows_without_wall_time(kept)
     assert header == header_kept and len(rows) == len(rows_kept)
     generation = header.index("generation")
-    retired_at = max(int(r[generation]) for r in rows if r[0] == done_first)
     for row, row_kept in zip(rows, rows_kept, strict=True):
         if row[0] == done_first or int(row[generation]) <= retired_at:
             assert row == row_kept
@@ -102,10 +137,32 @@ def test_a_retired_seed_changes_nothing_but_the_batch(tmp_path, monkeypatch, cap
     steps = header.index("env_steps")
     assert min(int(r[steps]) for r in rows if r[0] == last) < 240 <= int(rows[-1][steps])
 
-    a, b = as_arrays(final_state(retired)), as_arrays(final_state(kept))
+    a, b = as_arrays(final_state(run_dir)), as_arrays(final_state(kept))
     first, other = int(done_first), int(last)
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x[first], y[first])
         np.testing.assert_allclose(x[other], y[other], rtol=1e-3, atol=1e-5)
-    policy = json.loads((retired / "policy" / "policy.json").read_text())
+    policy = json.loads((run_dir / "policy" / "policy.json").read_text())
     assert policy["final"] and min(policy["total_steps"]) >= 240
+
+
+def test_a_resumed_run_retires_before_compiling_and_ends_bit_for_bit(tmp_path, retired):
+    """Resumed from a checkpoint written after the retirement (every seed in it), the run
+    compiles for the last seed alone and ends exactly where the uninterrupted run ended."""
+    run_dir, _, _, last, retired_at = retired
+    copy = tmp_path / "resumed"
+    shutil.copytree(run_dir, copy)
+    ck = Checkpointer(copy / "checkpoints")
+    steps = ck.all()
+    ck.close()
+    start = retired_at + RESUME_FROM
+    assert start in steps and start < steps[-1]
+    for step in steps:
+        if step > start:
+            shutil.rmtree(copy / "checkpoints" / str(step))
+    log = train(copy, retire=True, resume=True)
+    assert f"resuming {copy} at generation {start}" in log
+    assert re.search(rf"compiling for seed {last} alone", log), log
+    assert rows_without_wall_time(copy) == rows_without_wall_time(run_dir)
+    for x, y in zip(as_arrays(final_state(copy)), as_arrays(final_state(run_dir)), strict=True):
+        np.testing.assert_array_equal(x, y)
