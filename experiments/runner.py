@@ -483,12 +483,8 @@ class Runner:
         self.active = running
 
         def names(indices):
-            return (
-                "seed"
-                + "s" * (len(indices) > 1)
-                + " "
-                + ", ".join(str(self.seeds[i]) for i in indices)
-            )
+            seeds = ", ".join(str(self.seeds[i]) for i in indices)
+            return f"seed{'s' if len(indices) > 1 else ''} {seeds}"
 
         log.info(
             f"{names(finished)} reached {total:,} steps: compiling for {names(running)} alone "

@@ -12,7 +12,9 @@ at their first step, none lasts more than EDGE_MAX_STEPS steps) and `toy_fixed_s
 
 from __future__ import annotations
 
+import csv
 import os
+from pathlib import Path
 
 _OPT_FLAG = "--xla_backend_optimization_level"
 if _OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):  # must precede the first JAX computation
@@ -22,9 +24,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+import yaml  # noqa: E402
 from hypothesis import HealthCheck, settings  # noqa: E402
 
 from cemrl_jax import Config, make_trainer  # noqa: E402
+from cemrl_jax.checkpoint import Checkpointer  # noqa: E402
 from cemrl_jax.envs import TOY_ENVS, PointEnv  # noqa: E402
 from cemrl_jax.replay import Transition  # noqa: E402
 
@@ -197,3 +201,49 @@ def check_generation(config, metrics, rows, done_rule) -> list[slice]:
         learners = returns[:num_learners].mean()
         np.testing.assert_allclose(float(metrics["fitness_learners"]), learners, **close)
     return episodes
+
+
+# --- what a run directory holds (tests of the runner) ---------------------------------------------
+
+
+def metrics_without_wall_time(run_dir: Path) -> list[list[str]]:
+    """metrics.csv's header and rows, less the one column that differs between equal runs."""
+    rows = list(csv.reader((Path(run_dir) / "metrics.csv").open()))
+    wall = rows[0].index("wall_time")
+    return [r[:wall] + r[wall + 1 :] for r in rows]
+
+
+def abstract_state(run_dir: Path):
+    """The shape of the state of the run in `run_dir`, every seed, from its config.yaml."""
+    saved = yaml.safe_load((Path(run_dir) / "config.yaml").read_text())
+    trainer = make_trainer(Config.from_dict(saved["config"]))
+    seeds = range(saved["runner"]["seed"], saved["runner"]["seed"] + saved["runner"]["num_seeds"])
+    keys = jax.vmap(jax.random.key)(jnp.asarray(list(seeds), dtype=jnp.uint32))
+    return jax.eval_shape(jax.vmap(trainer.init), keys)
+
+
+def final_checkpoint(run_dir: Path):
+    """The latest checkpoint of the run in `run_dir`."""
+    ck = Checkpointer(Path(run_dir) / "checkpoints")
+    try:
+        return ck.restore(abstract_state(run_dir))
+    finally:
+        ck.close()
+
+
+def host_leaves(tree) -> list[np.ndarray]:
+    """The leaves of `tree` as NumPy arrays (PRNG keys as their key data)."""
+
+    def host(x):
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x = jax.random.key_data(x)
+        return np.asarray(x)
+
+    return [host(x) for x in jax.tree.leaves(tree)]
+
+
+def assert_same_tree(a, b) -> None:
+    """`a` and `b` have the same structure and bit for bit the same leaves."""
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(host_leaves(a), host_leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)

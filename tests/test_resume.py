@@ -5,7 +5,6 @@ test_cli.py) trains the same program, so with the shared compilation cache only 
 
 from __future__ import annotations
 
-import csv
 import os
 import shutil
 import signal
@@ -14,14 +13,11 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
-import yaml
-from conftest import CLI_TINY_ARGS
+from conftest import CLI_TINY_ARGS, assert_same_tree, final_checkpoint, metrics_without_wall_time
 
-from cemrl_jax import Config, make_trainer
+from cemrl_jax import Config
 from cemrl_jax.checkpoint import Checkpointer
 
 # Two vmapped seeds on the terminating toy task: episodes end early, so the seeds cross the budget
@@ -62,36 +58,6 @@ def wait_for_rows(run_dir: Path, rows: int, proc: subprocess.Popen) -> None:
             proc.kill()
             pytest.fail(f"no {rows} rows in {run_dir}/metrics.csv after {TIMEOUT} s")
         time.sleep(0.02)
-
-
-def metrics_without_wall_time(run_dir: Path) -> list[list[str]]:
-    rows = list(csv.reader((run_dir / "metrics.csv").open()))
-    wall = rows[0].index("wall_time")
-    return [r[:wall] + r[wall + 1 :] for r in rows]
-
-
-def abstract_state(run_dir: Path):
-    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
-    trainer = make_trainer(Config.from_dict(saved["config"]))
-    seeds = range(saved["runner"]["seed"], saved["runner"]["seed"] + saved["runner"]["num_seeds"])
-    keys = jax.vmap(jax.random.key)(jnp.asarray(list(seeds), dtype=jnp.uint32))
-    return jax.eval_shape(jax.vmap(trainer.init), keys)
-
-
-def final_checkpoint(run_dir: Path):
-    ck = Checkpointer(run_dir / "checkpoints")
-    try:
-        return ck.restore(abstract_state(run_dir))
-    finally:
-        ck.close()
-
-
-def assert_same_tree(a, b) -> None:
-    assert jax.tree.structure(a) == jax.tree.structure(b)
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
-            x, y = jax.random.key_data(x), jax.random.key_data(y)
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 @pytest.fixture(scope="module")

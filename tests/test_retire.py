@@ -8,16 +8,20 @@ budget generations apart. RETIRE_REMAINING is lowered to 0 so that any gap retir
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import re
 import shutil
 
-import jax
 import numpy as np
 import pytest
-from conftest import TINY
+from conftest import (
+    TINY,
+    assert_same_tree,
+    final_checkpoint,
+    host_leaves,
+    metrics_without_wall_time,
+)
 
 from cemrl_jax import Config
 from cemrl_jax.checkpoint import Checkpointer
@@ -32,8 +36,6 @@ CONFIG = Config(
         "eval_every": 50,
     }
 )
-
-
 RESUME_FROM = 2  # generations after the retirement: the resumed run starts from that checkpoint
 
 
@@ -81,36 +83,9 @@ def retired(tmp_path_factory):
     match = re.search(r"seed (\d) reached 240 steps: compiling for seed (\d) alone", log)
     assert match, log
     first, last = match.groups()
-    header, *rows = rows_without_wall_time(run_dir)
+    header, *rows = metrics_without_wall_time(run_dir)
     retired_at = max(int(r[header.index("generation")]) for r in rows if r[0] == first)
     return run_dir, log, first, last, retired_at
-
-
-def rows_without_wall_time(run_dir):
-    rows = list(csv.reader((run_dir / "metrics.csv").open()))
-    wall = rows[0].index("wall_time")
-    return [r[:wall] + r[wall + 1 :] for r in rows]
-
-
-def final_state(run_dir):
-    from experiments import runner
-
-    ck = Checkpointer(run_dir / "checkpoints")
-    try:
-        keys = jax.vmap(jax.random.key)(np.arange(2, dtype=np.uint32))
-        trainer = runner.make_trainer(CONFIG)
-        return ck.restore(jax.eval_shape(jax.vmap(trainer.init), keys)).state
-    finally:
-        ck.close()
-
-
-def as_arrays(tree):
-    def host(x):
-        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
-            x = jax.random.key_data(x)
-        return np.asarray(x)
-
-    return [host(x) for x in jax.tree.leaves(tree)]
 
 
 def test_a_retired_seed_changes_nothing_but_the_batch(tmp_path, retired):
@@ -122,8 +97,8 @@ def test_a_retired_seed_changes_nothing_but_the_batch(tmp_path, retired):
     kept = tmp_path / "kept"
     assert "compiling for" not in train(kept, retire=False)
 
-    header, *rows = rows_without_wall_time(run_dir)
-    header_kept, *rows_kept = rows_without_wall_time(kept)
+    header, *rows = metrics_without_wall_time(run_dir)
+    header_kept, *rows_kept = metrics_without_wall_time(kept)
     assert header == header_kept and len(rows) == len(rows_kept)
     generation = header.index("generation")
     for row, row_kept in zip(rows, rows_kept, strict=True):
@@ -137,7 +112,7 @@ def test_a_retired_seed_changes_nothing_but_the_batch(tmp_path, retired):
     steps = header.index("env_steps")
     assert min(int(r[steps]) for r in rows if r[0] == last) < 240 <= int(rows[-1][steps])
 
-    a, b = as_arrays(final_state(run_dir)), as_arrays(final_state(kept))
+    a, b = host_leaves(final_checkpoint(run_dir).state), host_leaves(final_checkpoint(kept).state)
     first, other = int(done_first), int(last)
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x[first], y[first])
@@ -163,6 +138,5 @@ def test_a_resumed_run_retires_before_compiling_and_ends_bit_for_bit(tmp_path, r
     log = train(copy, retire=True, resume=True)
     assert f"resuming {copy} at generation {start}" in log
     assert re.search(rf"compiling for seed {last} alone", log), log
-    assert rows_without_wall_time(copy) == rows_without_wall_time(run_dir)
-    for x, y in zip(as_arrays(final_state(copy)), as_arrays(final_state(run_dir)), strict=True):
-        np.testing.assert_array_equal(x, y)
+    assert metrics_without_wall_time(copy) == metrics_without_wall_time(run_dir)
+    assert_same_tree(final_checkpoint(copy).state, final_checkpoint(run_dir).state)
