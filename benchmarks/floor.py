@@ -31,7 +31,7 @@ from benchmarks.common import (
 )
 from cemrl_jax import Config, replay
 from cemrl_jax import train as train_lib
-from cemrl_jax.envs import env_from_config, observation_size
+from cemrl_jax.envs import env_from_config, observation_size, with_warp_worlds
 from cemrl_jax.networks import make_actor, make_critic
 from cemrl_jax.td3 import make_td3
 
@@ -138,7 +138,8 @@ def measure(envs, backend: str, config: Config, parts=("env", "learner"),
     for num_seeds in seeds:
         batch = env_batch(config, num_seeds)
         for name in envs:
-            env = env_from_config(config.replace(env=name, backend=backend))
+            env = env_from_config(with_warp_worlds(config.replace(env=name, backend=backend),
+                                                   num_seeds))
             env_s = env_step_seconds(env, batch) if "env" in parts else float("nan")
             if "learner" in parts and num_seeds not in learner:
                 learner[num_seeds] = learner_step_seconds(

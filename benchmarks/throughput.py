@@ -44,7 +44,7 @@ from benchmarks.floor import (
 from cemrl_jax import Config, make_trainer, replay
 from cemrl_jax import cem as cem_lib
 from cemrl_jax import train as train_lib
-from cemrl_jax.envs import env_from_config, observation_size
+from cemrl_jax.envs import env_from_config, observation_size, with_warp_worlds
 from cemrl_jax.networks import make_critic
 from cemrl_jax.td3 import make_td3
 
@@ -67,7 +67,7 @@ def learning_state(trainer, config: Config, key, num_seeds: int):
 
 
 def end_to_end(config: Config, num_seeds: int, generations: int) -> dict:
-    trainer = make_trainer(config)
+    trainer = make_trainer(with_warp_worlds(config, num_seeds))
     full = jnp.int32(config.pop_size * config.episode_length)
 
     def step(state):
@@ -99,7 +99,7 @@ def end_to_end(config: Config, num_seeds: int, generations: int) -> dict:
 
 def phases(config: Config, repeats: int = 3, num_seeds: int = 1) -> dict:
     """Seconds of each phase of one generation, each jitted alone, vmapped over `num_seeds`."""
-    trainer = make_trainer(config)
+    trainer = make_trainer(with_warp_worlds(config, num_seeds))
     env, actor = trainer.env, trainer.actor
     key = jax.random.key(1)
     state = learning_state(trainer, config, key, num_seeds)  # every leaf [num_seeds, ...]
@@ -209,7 +209,8 @@ def baseline(config: Config, episode_steps: int = 100, updates: int = 300) -> di
 
 def measured_floors(config: Config, env, num_seeds: int) -> dict:
     """`floor.phase_floors` of a full-length generation, measured `num_seeds` wide."""
-    env_s = env_step_seconds(env, env_batch(config, num_seeds))
+    env_s = env_step_seconds(env_from_config(with_warp_worlds(config, num_seeds)),
+                             env_batch(config, num_seeds))
     critic_s, actor_s, _ = learner_step_seconds(config, observation_size(env), env.action_size,
                                                 num_seeds=num_seeds)
     return phase_floors(env_s, critic_s, actor_s, config, config.pop_size * config.episode_length)

@@ -33,6 +33,11 @@ class Config:
     # halfcheetah/hopper/walker2d with their XML's 4 and 50.
     solver_iterations: int = 0  # Newton iterations per physics step (opt.iterations)
     solver_ls_iterations: int = 0  # line-search iterations per Newton iteration (opt.ls_iterations)
+    # MJX implementation (backend=mjx): jax (MJX's JAX code, as Brax) | warp (MuJoCo Warp, the
+    # warp-lang package; the same model, float32 differences only: benchmarks/physics.py).
+    physics: str = "jax"
+    warp_worlds: int = 0  # parallel worlds MuJoCo Warp sizes its buffers for; 0 = one seed's batch
+    warp_contacts_per_world: int = 0  # contact slots per world; 0 = MuJoCo Warp's guess (48 on ant)
     # --- CEM ----------------------------------------------------------------------------------
     pop_size: int = 10  # individuals sampled per generation
     num_learners: int = 5  # the first num_learners individuals take TD3 gradient steps
@@ -243,6 +248,9 @@ def _check_values(c: Config) -> None:
         c.backend == "mjx" or (c.solver_iterations == 0 and c.solver_ls_iterations == 0),
         f"solver_iterations/solver_ls_iterations apply to backend=mjx only (backend={c.backend!r})",
     )
+    for name in ("warp_worlds", "warp_contacts_per_world"):
+        value = getattr(c, name)
+        _require(value >= 0, f"{name}={value} must be >= 0 (0 = automatic)")
     _require(c.pop_size >= 2, f"pop_size={c.pop_size} must be >= 2")
     _require(
         not c.antithetic or c.pop_size % 2 == 0,
@@ -303,4 +311,4 @@ def _check_values(c: Config) -> None:
     # Imported here: envs imports brax, and only this check needs it.
     from cemrl_jax.envs import check_env
 
-    check_env(c.env, c.backend)
+    check_env(c.env, c.backend, c.physics)

@@ -7,18 +7,28 @@ auto-reset or episode wrapper is needed. `State.done` is a true termination only
 
 Backends: every Brax environment runs on `mjx` (the default) except `swimmer`, which Brax
 implements for `generalized` only.
+
+Physics on `mjx`: `physics="jax"` (the default) steps MJX's JAX implementation, as Brax does;
+`physics="warp"` steps the same model through MuJoCo Warp (`mjx.put_model(..., impl="warp")`,
+the `warp-lang` package), keeping Brax's reset, reward and observation code: only the pipeline's
+`init`/`step` change (`WarpPipeline`). `benchmarks/physics.py` measures both, speed and the
+per-step state difference.
 """
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax import envs as brax_envs
 from brax.envs.base import Env, State
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")
+PHYSICS = ("jax", "warp")  # MJX's implementations: its JAX code, or MuJoCo Warp
 # Brax environments that reject some backends (their constructors raise on them).
 BACKEND_SUPPORT = {"swimmer": ("generalized",)}
 # Brax's own test environment is not a task.
@@ -84,8 +94,8 @@ def env_names() -> tuple[str, ...]:
     return tuple(sorted(TOY_ENVS)) + brax_env_names()
 
 
-def check_env(name: str, backend: str) -> None:
-    """Raises ValueError for an unknown environment or an unsupported backend."""
+def check_env(name: str, backend: str, physics: str = "jax") -> None:
+    """Raises ValueError for an unknown environment, backend or physics, or a bad combination."""
     if name not in TOY_ENVS and name not in brax_env_names():
         raise ValueError(f"env={name!r} is unknown; valid environments: {', '.join(env_names())}")
     if backend not in BACKENDS:
@@ -94,6 +104,13 @@ def check_env(name: str, backend: str) -> None:
     if name not in TOY_ENVS and backend not in supported:
         raise ValueError(
             f"backend={backend!r} is not supported by env={name!r}; use backend={supported[0]}"
+        )
+    if physics not in PHYSICS:
+        raise ValueError(f"physics={physics!r} is unknown; valid values: {', '.join(PHYSICS)}")
+    if physics == "warp" and (name in TOY_ENVS or backend != "mjx"):
+        raise ValueError(
+            f"physics='warp' steps MuJoCo models on backend=mjx; env={name!r} runs on "
+            f"backend={backend!r} (use physics=jax)"
         )
 
 
@@ -107,14 +124,21 @@ def observation_size(env: Env) -> int:
 
 
 def make_env(
-    name: str, backend: str = "mjx", solver_iterations: int = 0, solver_ls_iterations: int = 0
+    name: str,
+    backend: str = "mjx",
+    solver_iterations: int = 0,
+    solver_ls_iterations: int = 0,
+    physics: str = "jax",
+    warp_worlds: int = 1,
+    warp_contacts_per_world: int = 0,
 ) -> Env:
     """The raw environment `name` (a toy environment ignores `backend` and the solver).
 
     `solver_iterations` / `solver_ls_iterations` > 0 replace the MJX solver's iteration limits
-    (`sys.opt.iterations` / `sys.opt.ls_iterations`); 0 keeps what Brax loads.
+    (`sys.opt.iterations` / `sys.opt.ls_iterations`); 0 keeps what Brax loads. `physics="warp"`
+    steps it through MuJoCo Warp (see `use_warp`), with room for `warp_worlds` parallel worlds.
     """
-    check_env(name, backend)
+    check_env(name, backend, physics)
     if name in TOY_ENVS:
         return TOY_ENVS[name]()
     env = brax_envs.get_environment(name, backend=backend)
@@ -127,11 +151,177 @@ def make_env(
         if backend != "mjx":
             raise ValueError("solver_iterations/solver_ls_iterations apply to backend=mjx only")
         env.sys = env.sys.tree_replace(options)
+    if physics == "warp":
+        use_warp(env, warp_worlds, warp_contacts_per_world)
     return env
 
 
-def env_from_config(config) -> Env:
-    """The environment of a run: `config.env` on `config.backend` with its solver settings."""
-    return make_env(
-        config.env, config.backend, config.solver_iterations, config.solver_ls_iterations
+def play_worlds(config) -> int:
+    """Most episodes one seed plays in one physics batch, for any algorithm (an upper bound)."""
+    return (
+        config.pop_size * config.erl_num_evals + config.num_learners + config.num_eval_episodes + 1
     )
+
+
+def with_warp_worlds(config, num_seeds: int):
+    """`config` with MuJoCo Warp's buffers sized for `num_seeds` vmapped seeds (if it uses Warp
+    and leaves `warp_worlds` automatic); otherwise `config` itself."""
+    if config.physics != "warp" or config.warp_worlds:
+        return config
+    return config.replace(warp_worlds=num_seeds * play_worlds(config))
+
+
+def env_from_config(config) -> Env:
+    """The environment of a run: `config.env` on `config.backend` with its physics settings."""
+    return make_env(
+        config.env,
+        config.backend,
+        config.solver_iterations,
+        config.solver_ls_iterations,
+        config.physics,
+        config.warp_worlds or play_worlds(config),
+        config.warp_contacts_per_world,
+    )
+
+
+# --- MuJoCo Warp -------------------------------------------------------------------------------
+
+
+def warp_available() -> bool:
+    from mujoco.mjx.warp import WARP_INSTALLED
+
+    return bool(WARP_INSTALLED)
+
+
+def _copy_options(mj_model, opt) -> None:
+    """Writes the MJX `Option` that Brax set (`env.sys.opt`) into `mj_model.opt`.
+
+    Brax changes its environments' MJX solver settings on `env.sys` only (ant: Newton, 1
+    iteration, 4 line-search iterations, no Euler damping); MuJoCo Warp is built from the
+    `MjModel`, so they are copied over, field by field.
+    """
+    for field in dataclasses.fields(opt):
+        if field.name.startswith("_") or not hasattr(mj_model.opt, field.name):
+            continue
+        value = getattr(opt, field.name)
+        current = getattr(mj_model.opt, field.name)
+        if isinstance(current, np.ndarray):
+            current[...] = np.asarray(value, dtype=current.dtype)
+        else:  # int, float, or a MuJoCo enum (an int)
+            setattr(mj_model.opt, field.name, type(current)(value))
+
+
+# MuJoCo Warp's OverflowType bits for "the solver stopped at its iteration limit" (ITERATIONS,
+# LS_ITERATIONS): an accuracy setting, not a lost contact; every other bit is a full buffer.
+_SOLVER_LIMIT_BITS = (1 << 9) | (1 << 10)
+
+
+class WarpPipeline:
+    """Brax's MJX pipeline (`brax.mjx.pipeline.init` / `step`) stepping through MuJoCo Warp.
+
+    Brax's environments call `self._pipeline.init(sys, q, qd, ...)` and
+    `self._pipeline.step(sys, state, action)`; this object answers both with the Warp model and a
+    Warp data template made once, and builds Brax's `State` (q, qd, x, xd and the MJX data) as
+    Brax's pipeline does, so the environments' reward, termination and observation code is
+    unchanged. Contacts are not converted to Brax's `Contact` (`state.contact` is None): the
+    environments used here do not read them.
+
+    MuJoCo Warp keeps contacts in one buffer shared by all worlds of a call (`naconmax`), sized
+    here as `contacts_per_world * worlds`; a step that needs more sets the world's `overflow` bits,
+    which `physics_overflow` reads and the trainers report as a guard. That buffer is scratch
+    space (every step's collision detection refills it), so each call gets the template's, never
+    the previous step's: carried through a `vmap`ped loop, the previous one would pick up the
+    batch axes of an outer `vmap` (over seeds) that MuJoCo Warp refuses on shared fields.
+    """
+
+    def __init__(self, env: Env, worlds: int, contacts_per_world: int = 0):
+        from mujoco import mjx
+        from mujoco.mjx.third_party.mujoco_warp._src import io as mjwarp_io
+        from mujoco.mjx.third_party.mujoco_warp._src import types as mjwarp_types
+
+        mj_model = copy.deepcopy(env.sys.mj_model)
+        _copy_options(mj_model, env.sys.opt)
+        per_world = contacts_per_world or mjwarp_io._default_nconmax(mj_model)
+        self.naconmax = per_world * max(1, worlds)
+        model = mjx.put_model(mj_model, impl="warp")
+        # Print buffer overflows only, not "solver iterations limit reached": Brax's ant runs 1
+        # Newton iteration by design. `physics_overflow` reads the buffer bits as a guard.
+        warn = int(mjwarp_types.OverflowType.ALL & ~_SOLVER_LIMIT_BITS)
+        self.model = model.replace(
+            opt=model.opt.replace(_impl=model.opt._impl.replace(warn_overflow=warn))
+        )
+        self.data = mjx.make_data(mj_model, impl="warp", naconmax=self.naconmax)
+        self._quats = _quaternion_slices(mj_model)
+        self._shared = {  # the fields all worlds share: the contact buffer and its counters
+            k: v
+            for k, v in vars(self.data._impl).items()
+            if k.startswith("contact__") or k in ("nacon", "ncollision")
+        }
+
+    def _with_fresh_shared(self, data):
+        return data.replace(_impl=data._impl.replace(**self._shared))
+
+    @staticmethod
+    def _brax_fields(sys, data):
+        from brax import base
+
+        x = base.Transform(pos=data.xpos[1:], rot=data.xquat[1:])
+        cvel = base.Motion(vel=data.cvel[1:, 3:], ang=data.cvel[1:, :3])
+        offset = data.xpos[1:, :] - data.subtree_com[sys.body_rootid[1:]]
+        xd = base.Transform.create(pos=offset).vmap().do(cvel)
+        return {"q": data.qpos, "qd": data.qvel, "x": x, "xd": xd}
+
+    def init(self, sys, q, qd, act=None, ctrl=None, unused_debug=False):
+        from brax.mjx.base import State as MjxState
+        from mujoco import mjx
+
+        for start in self._quats:  # MJX's JAX kinematics stores them normalised; Warp does not
+            q = q.at[start : start + 4].set(
+                q[start : start + 4] / jnp.linalg.norm(q[start : start + 4])
+            )
+        data = self.data.replace(qpos=q, qvel=qd)
+        if act is not None:
+            data = data.replace(act=act)
+        if ctrl is not None:
+            data = data.replace(ctrl=ctrl)
+        data = mjx.forward(self.model, self._with_fresh_shared(data))
+        return MjxState(contact=None, **self._brax_fields(sys, data), **data.__dict__)
+
+    def step(self, sys, state, act, unused_debug=False):
+        from mujoco import mjx
+
+        data = mjx.step(self.model, self._with_fresh_shared(state.replace(ctrl=act)))
+        return data.replace(**self._brax_fields(sys, data))
+
+
+def _quaternion_slices(mj_model) -> tuple[int, ...]:
+    """qpos offsets of the quaternions of free and ball joints."""
+    import mujoco
+
+    starts = []
+    for joint in range(mj_model.njnt):
+        address = int(mj_model.jnt_qposadr[joint])
+        if mj_model.jnt_type[joint] == mujoco.mjtJoint.mjJNT_FREE:
+            starts.append(address + 3)
+        elif mj_model.jnt_type[joint] == mujoco.mjtJoint.mjJNT_BALL:
+            starts.append(address)
+    return tuple(starts)
+
+
+def use_warp(env: Env, worlds: int, contacts_per_world: int = 0) -> Env:
+    """Makes the Brax MJX environment `env` step through MuJoCo Warp (in place; returns it)."""
+    if not warp_available():
+        raise ValueError(
+            "physics='warp' needs the warp-lang package: pip install 'cemrl-jax[warp]'"
+        )
+    env._pipeline = WarpPipeline(env, worlds, contacts_per_world)
+    return env
+
+
+def physics_overflow(state: State) -> jax.Array:
+    """[] bool: MuJoCo Warp dropped contacts or constraints in this step (else False)."""
+    impl = getattr(state.pipeline_state, "_impl", None)
+    overflow = getattr(impl, "overflow", None)
+    if overflow is None:
+        return jnp.bool_(False)
+    return jnp.any((overflow & ~_SOLVER_LIMIT_BITS) != 0)

@@ -25,16 +25,20 @@ QUANTITIES = (
     "fitness",  # the population's returns
     "eval_return",  # the mean actor's evaluation returns
     "transitions",  # the valid transitions that enter the replay buffer
+    "physics_overflow",  # bool flags: MuJoCo Warp ran out of contact or constraint slots
 )
 
 
 def _any_nonfinite(tree: Any) -> jax.Array:
-    """[] bool: some inexact leaf of `tree` holds a NaN or an Inf (integer leaves are skipped)."""
+    """[] bool: some inexact leaf of `tree` holds a NaN or an Inf, or some bool leaf is set.
+
+    Integer leaves are skipped; a bool leaf is a flag that is bad when set (physics_overflow).
+    """
     flags = [
         jnp.logical_not(jnp.isfinite(x).all())
         for x in jax.tree.leaves(tree)
         if jnp.issubdtype(jnp.result_type(x), jnp.inexact)
-    ]
+    ] + [jnp.any(x) for x in jax.tree.leaves(tree) if jnp.result_type(x) == jnp.bool_]
     if not flags:
         return jnp.bool_(False)
     return jnp.stack(flags).any()

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from brax.envs.base import Env
 from flax import struct
 
+from cemrl_jax.envs import physics_overflow
 from cemrl_jax.replay import Transition
 
 Params = Any
@@ -28,6 +29,9 @@ class Episode:
     mask: jax.Array  # [episode_length] bool: the step happened (no termination before it)
     episode_return: jax.Array  # [] undiscounted sum of the valid rewards
     length: jax.Array  # [] int32 number of valid steps (what counts toward the budget)
+    # [] bool: the physics dropped contacts or constraints in a valid step (MuJoCo Warp's fixed
+    # buffers; always False for MJX's JAX physics and the toy tasks)
+    physics_overflow: jax.Array
 
 
 def rollout(
@@ -46,7 +50,7 @@ def rollout(
     """
 
     def step(carry, inputs_t):
-        state, alive = carry
+        state, alive, overflow = carry
         if step_inputs is None:
             action = policy(params, state.obs)
         else:
@@ -60,10 +64,13 @@ def rollout(
             done=next_state.done,
         )
         still_alive = alive & (next_state.done == 0)
-        return (next_state, still_alive), (transition, alive)
+        overflow = overflow | (alive & physics_overflow(next_state))
+        return (next_state, still_alive, overflow), (transition, alive)
 
-    init = (env.reset(key), jnp.bool_(True))
-    _, (transitions, mask) = jax.lax.scan(step, init, xs=step_inputs, length=episode_length)
+    init = (env.reset(key), jnp.bool_(True), jnp.bool_(False))
+    (_, _, overflow), (transitions, mask) = jax.lax.scan(
+        step, init, xs=step_inputs, length=episode_length
+    )
     # `where`, not a product: a masked step may hold NaN (e.g. physics after a fall).
     episode_return = jnp.where(mask, transitions.reward, 0.0).sum()
     return Episode(
@@ -71,6 +78,7 @@ def rollout(
         mask=mask,
         episode_return=episode_return,
         length=mask.sum().astype(jnp.int32),
+        physics_overflow=overflow,
     )
 
 
@@ -129,19 +137,20 @@ def rollout_batch(
     mask = jnp.zeros((episode_length, batch), bool)
 
     def running(carry):
-        t, _, alive, _, _ = carry
+        t, _, alive, _, _, _ = carry
         return (t < episode_length) & alive.any()
 
     def body(carry):
-        t, states, alive, outputs, mask = carry
+        t, states, alive, outputs, mask, overflow = carry
         next_states, transition = transition_of(states, batch_params, t)
         outputs = jax.tree.map(lambda buf, x: buf.at[t].set(x), outputs, transition)
         mask = mask.at[t].set(alive)
-        return t + 1, next_states, alive & (next_states.done == 0), outputs, mask
+        overflow = overflow | (alive & jax.vmap(physics_overflow)(next_states))
+        return t + 1, next_states, alive & (next_states.done == 0), outputs, mask, overflow
 
     alive = jnp.ones((batch,), bool) if active is None else active.astype(bool)
-    init = (jnp.int32(0), states, alive, outputs, mask)
-    _, _, _, outputs, mask = jax.lax.while_loop(running, body, init)
+    init = (jnp.int32(0), states, alive, outputs, mask, jnp.zeros((batch,), bool))
+    _, _, _, outputs, mask, overflow = jax.lax.while_loop(running, body, init)
     transitions = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), outputs)  # [batch, T, ...]
     mask = mask.T  # [batch, episode_length]
     episode_return = jnp.where(mask, transitions.reward, 0.0).sum(axis=1)
@@ -150,4 +159,5 @@ def rollout_batch(
         mask=mask,
         episode_return=episode_return,
         length=mask.sum(axis=1).astype(jnp.int32),
+        physics_overflow=overflow,
     )

@@ -400,6 +400,11 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
                 "fitness": fitness,
                 "eval_return": eval_episodes.episode_return,
                 "transitions": guards.valid_only(stored, store_mask),  # what is stored
+                "physics_overflow": (
+                    pop_episodes.physics_overflow,
+                    eval_episodes.physics_overflow,
+                    noisy_episodes.physics_overflow if action_noise else None,
+                ),
             }
         )
         return new_state, metrics

@@ -35,7 +35,7 @@ import yaml
 import cemrl_jax
 from cemrl_jax.checkpoint import Checkpointer, save_policy
 from cemrl_jax.config import Config
-from cemrl_jax.envs import TOY_ENVS
+from cemrl_jax.envs import TOY_ENVS, with_warp_worlds
 from cemrl_jax.logger import MetricsLogger, order_columns
 from cemrl_jax.memory import check_fits
 from cemrl_jax.train import make_trainer
@@ -351,7 +351,9 @@ class Runner:
             raise ValueError("wandb=true needs the wandb package: pip install wandb")
         if config.total_steps >= 2**31:
             raise ValueError(f"total_steps={config.total_steps} must be < 2**31 (int32 counters)")
-        self.trainer = make_trainer(config)  # builds the environment; checks one seed fits
+        # Builds the environment and checks one seed fits; MuJoCo Warp's shared buffers are sized
+        # for every seed's worlds (config.yaml keeps warp_worlds=0, automatic).
+        self.trainer = make_trainer(with_warp_worlds(config, options.num_seeds))
         self.env = self.trainer.env
         self.obs_size = self.trainer.obs_size
         self.need = check_fits(config, self.obs_size, self.env.action_size, options.num_seeds)
@@ -620,7 +622,18 @@ class Runner:
             )
         else:
             kept = "no checkpoint was written before it"
-        quantities = ", ".join(_describe_nonfinite(int(bad["nonfinite"])))
+        names = _describe_nonfinite(int(bad["nonfinite"]))
+        if "physics_overflow" in names:  # a full buffer of MuJoCo Warp, not a NaN
+            names.remove("physics_overflow")
+            log.error(
+                f"error: MuJoCo Warp ran out of contact or constraint slots at {where} "
+                f"(warp_worlds={self.config.warp_worlds}, warp_contacts_per_world="
+                f"{self.config.warp_contacts_per_world}): raise warp_contacts_per_world. "
+                f"Stopped without saving this state; {kept}"
+            )
+            if not names:
+                return
+        quantities = ", ".join(names)
         log.error(
             f"error: non-finite values at {where}: {quantities}. "
             f"Stopped without saving this state; {kept}"

@@ -260,6 +260,7 @@ def make_trainer(config: Config) -> Trainer:
                 "fitness": fitness,
                 "eval_return": evaluation.episode_return,
                 "transitions": guards.valid_only(stored.transitions, stored.mask),
+                "physics_overflow": (stored.physics_overflow, evaluation.physics_overflow),
             }
         )
         return new_state, metrics

@@ -179,6 +179,7 @@ def make_trainer(config: Config) -> Trainer:
                 "fitness": explore.episode_return,
                 "eval_return": evaluation.episode_return,
                 "transitions": guards.valid_only(explore.transitions, explore.mask),
+                "physics_overflow": (explore.physics_overflow, evaluation.physics_overflow),
             }
         )
         return new_state, metrics

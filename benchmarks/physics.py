@@ -1,0 +1,154 @@
+"""MuJoCo Warp against MJX's JAX physics: step time and per-step state difference.
+
+For each environment (Brax's own model and solver settings, `backend=mjx`):
+
+* `step_ms`: one vmapped `env.step` of `batch` worlds inside a `lax.scan`, for `physics=jax`
+  and `physics=warp` (`--batches 11,110`: one seed's play batch and ten seeds');
+* teacher-forced one-step difference: MJX's JAX physics plays `--steps` steps from `--worlds`
+  resets with uniform random actions; from every visited state (qpos, qvel and the solver's warm
+  start) MuJoCo Warp takes the same step, and its next qpos/qvel are compared with MJX's. The
+  columns are the mean and the max over steps and worlds of the largest |difference| of a state
+  (qvel also relative to max(1, |qvel|));
+* free-running divergence: both play the same action sequence from the same resets; the first
+  step at which some qpos differs by more than 1e-3, and the mean |return difference| (these
+  tasks are chaotic: any float32 difference grows, so this is an upper bound on what a learner
+  can notice).
+
+    python -m benchmarks.physics --envs ant,hopper,halfcheetah,walker2d
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from benchmarks.common import (
+    benchmark_parser,
+    header,
+    locked_call,
+    parse_overrides,
+    table,
+    write_json,
+)
+from benchmarks.floor import env_step_seconds
+from cemrl_jax.envs import make_env
+
+
+def _states_and_actions(env, key, worlds: int, steps: int):
+    """MJX trajectory: (qpos, qvel, warmstart) at every step, actions, next qpos/qvel, rewards."""
+    key_reset, key_action = jax.random.split(key)
+    actions = jax.random.uniform(key_action, (steps, worlds, env.action_size), minval=-1, maxval=1)
+
+    def run(keys, actions):
+        states = jax.vmap(env.reset)(keys)
+
+        def body(states, action):
+            ps = states.pipeline_state
+            before = (ps.qpos, ps.qvel, ps.qacc_warmstart)
+            states = jax.vmap(env.step)(states, action)
+            after = (states.pipeline_state.qpos, states.pipeline_state.qvel, states.reward)
+            return states, (before, after)
+
+        return jax.lax.scan(body, states, actions)[1]
+
+    keys = jax.random.split(key_reset, worlds)
+    return keys, actions, locked_call(jax.jit(run), keys, actions)
+
+
+def teacher_forced(env_warp, before, actions):
+    """Warp's next (qpos, qvel) from each of MJX's visited states, leaves [steps, worlds, ..]."""
+    pipeline = env_warp._pipeline
+
+    def one(q, qd, warm, action):
+        state = pipeline.init(env_warp.sys, q, qd).replace(qacc_warmstart=warm)
+        state = env_warp.pipeline_step(state, action)
+        return state.qpos, state.qvel
+
+    fn = jax.jit(jax.vmap(jax.vmap(one)))  # [steps, worlds]
+    return locked_call(fn, *before, actions)
+
+
+def free_running(env, keys, actions):
+    """(qpos [steps, worlds, nq], reward [steps, worlds]) of `env` playing `actions`."""
+
+    def run(keys, actions):
+        states = jax.vmap(env.reset)(keys)
+
+        def body(states, action):
+            states = jax.vmap(env.step)(states, action)
+            return states, (states.pipeline_state.qpos, states.reward)
+
+        return jax.lax.scan(body, states, actions)[1]
+
+    return locked_call(jax.jit(run), keys, actions)
+
+
+def compare(name: str, worlds: int, steps: int, batches, overrides: dict) -> list[dict]:
+    env_jax = make_env(name, "mjx", **overrides)
+    env_warp = make_env(name, "mjx", physics="warp", warp_worlds=max(worlds, *batches),
+                        **overrides)
+    keys, actions, (before, after) = _states_and_actions(env_jax, jax.random.key(0), worlds, steps)
+    q_warp, qd_warp = teacher_forced(env_warp, before, actions)
+    dq = np.abs(np.asarray(q_warp) - np.asarray(after[0])).max(axis=-1)  # [steps, worlds]
+    qd_ref = np.asarray(after[1])
+    dqd = np.abs(np.asarray(qd_warp) - qd_ref).max(axis=-1)
+    dqd_rel = dqd / np.maximum(1.0, np.abs(qd_ref).max(axis=-1))
+
+    q_free, r_free = free_running(env_warp, keys, actions)
+    drift = np.abs(np.asarray(q_free) - np.asarray(after[0])).max(axis=-1).max(axis=-1)  # [steps]
+    apart = np.nonzero(drift > 1e-3)[0]
+    returns_jax, returns_warp = np.asarray(after[2]).sum(0), np.asarray(r_free).sum(0)
+    fidelity = {
+        "env": name,
+        "worlds": worlds,
+        "steps": steps,
+        "qpos_diff_mean": float(dq.mean()),
+        "qpos_diff_max": float(dq.max()),
+        "qvel_diff_mean": float(dqd.mean()),
+        "qvel_rel_diff_max": float(dqd_rel.max()),
+        "free_apart_step": int(apart[0]) if apart.size else steps,
+        "return_diff_mean": float(np.abs(returns_warp - returns_jax).mean()),
+        "return_jax_mean": float(returns_jax.mean()),
+    }
+    rows = [fidelity]
+    for batch in batches:
+        rows.append({
+            "env": name,
+            "batch": batch,
+            "jax_step_ms": 1e3 * env_step_seconds(env_jax, batch),
+            "warp_step_ms": 1e3 * env_step_seconds(env_warp, batch),
+        })
+        rows[-1]["speedup"] = rows[-1]["jax_step_ms"] / rows[-1]["warp_step_ms"]
+    for row in rows:
+        print(row, flush=True)
+    return rows
+
+
+def make_parser():
+    parser = benchmark_parser(__doc__, "make_env overrides (solver_iterations=..)")
+    parser.add_argument("--envs", default="ant,hopper,halfcheetah,walker2d")
+    parser.add_argument("--worlds", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--batches", default="11,110", help="step-time batch sizes")
+    return parser
+
+
+def main(argv=None):
+    args = make_parser().parse_args(argv)
+    batches = tuple(int(b) for b in args.batches.split(",") if b)
+    rows = []
+    for name in args.envs.split(","):
+        rows += compare(name, args.worlds, args.steps, batches, parse_overrides(args.set))
+    print(header())
+    print(table([r for r in rows if "worlds" in r],
+                ["env", "worlds", "steps", "qpos_diff_mean", "qpos_diff_max", "qvel_diff_mean",
+                 "qvel_rel_diff_max", "free_apart_step", "return_diff_mean", "return_jax_mean"]))
+    print()
+    print(table([r for r in rows if "batch" in r],
+                ["env", "batch", "jax_step_ms", "warp_step_ms", "speedup"]))
+    write_json(args.json, {"rows": rows})
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""MuJoCo Warp physics (`physics="warp"`): the same Brax task as MJX's JAX physics, on the CPU.
+
+Warp runs its kernels on the CPU too (compiled once, then cached under ~/.cache/warp), so these
+check the environment layer against MJX's JAX implementation here; the step times and the
+1000-step table of every task are GPU measurements (`python -m benchmarks.physics`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import tiny_config
+
+from cemrl_jax import guards, make_train
+from cemrl_jax.config import Config
+from cemrl_jax.envs import make_env, physics_overflow, play_worlds, with_warp_worlds
+from cemrl_jax.rollout import rollout_batch
+
+pytestmark = pytest.mark.slow
+
+
+def _linear_policy(params, obs):
+    return jnp.tanh(params @ jnp.concatenate([obs, jnp.ones(1)]))
+
+
+def _play(env, seeds: int, batch: int, steps: int):
+    """Episodes of random linear policies, `seeds` x `batch` (a vmap over seeds, as train's)."""
+    obs_size = int(jax.eval_shape(env.reset, jax.random.key(0)).obs.shape[-1])
+
+    def one_seed(key):
+        key_params, key_reset = jax.random.split(key)
+        params = 0.3 * jax.random.normal(key_params, (batch, env.action_size, obs_size + 1))
+        return rollout_batch(jax.random.split(key_reset, batch), env, _linear_policy, params, steps)
+
+    return jax.jit(jax.vmap(one_seed))(jax.random.split(jax.random.key(0), seeds))
+
+
+def test_warp_hopper_equals_mjx_jax_under_nested_vmap():
+    """Hopper, 2 seeds x 3 worlds, 40 steps: the same transitions to float32 rounding."""
+    reference = _play(make_env("hopper", "mjx"), 2, 3, 40)
+    warp = _play(make_env("hopper", "mjx", physics="warp", warp_worlds=6), 2, 3, 40)
+    np.testing.assert_array_equal(warp.mask, reference.mask)
+    for field in ("obs", "action", "reward", "next_obs", "done"):
+        got = np.asarray(getattr(warp.transitions, field))
+        want = np.asarray(getattr(reference.transitions, field))
+        np.testing.assert_allclose(got, want, atol=2e-4, rtol=1e-4, err_msg=field)
+    np.testing.assert_allclose(warp.episode_return, reference.episode_return, rtol=1e-4)
+    assert not np.asarray(warp.physics_overflow).any()
+    assert not np.asarray(reference.physics_overflow).any()
+
+
+def test_warp_copies_brax_s_solver_settings_and_normalises_the_reset_quaternion():
+    """Brax sets ant's solver on env.sys only; Warp gets it, and the same reset observations."""
+    env = make_env("ant", "mjx", physics="warp", warp_worlds=2)
+    model = env._pipeline.model
+    assert (int(model.opt.iterations), int(model.opt.ls_iterations)) == (1, 4)  # Brax's ant
+    keys = jax.random.split(jax.random.key(3), 2)
+    want = jax.jit(jax.vmap(make_env("ant", "mjx").reset))(keys).obs
+    got = jax.jit(jax.vmap(env.reset))(keys).obs
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    tuned = make_env("hopper", "mjx", 0, 10, physics="warp").sys.opt
+    assert int(tuned.ls_iterations) == 10
+    assert (
+        int(make_env("hopper", "mjx", 0, 10, physics="warp")._pipeline.model.opt.ls_iterations)
+        == 10
+    )
+
+
+def test_a_full_contact_buffer_is_reported_not_silent():
+    """One contact slot for every world: the ant's feet overflow it, and the episode says so."""
+    tight = make_env("ant", "mjx", physics="warp", warp_worlds=1, warp_contacts_per_world=1)
+    episodes = _play(tight, 1, 2, 5)
+    assert np.asarray(episodes.physics_overflow).all()
+    roomy = _play(make_env("ant", "mjx", physics="warp", warp_worlds=2), 1, 2, 5)
+    assert not np.asarray(roomy.physics_overflow).any()
+    state = jax.jit(jax.vmap(make_env("ant", "mjx").reset))(jax.random.split(jax.random.key(0), 2))
+    assert not np.asarray(jax.vmap(physics_overflow)(state)).any()  # MJX's JAX physics: never
+    mask = guards.nonfinite_mask({"physics_overflow": episodes.physics_overflow})
+    assert guards.describe(int(mask)) == ["physics_overflow"]
+
+
+def test_cem_td3_trains_with_warp_physics():
+    """Two generations of CEM-TD3 on hopper with Warp, 2 seeds vmapped: finite, no overflow."""
+    config = tiny_config(
+        env="hopper",
+        physics="warp",
+        episode_length=10,
+        start_steps=0,
+        total_steps=100,
+        pop_size=4,
+        num_learners=2,
+        num_elites=2,
+        num_eval_episodes=1,
+        max_generations=2,
+    )
+    config = with_warp_worlds(config, 2)
+    assert config.warp_worlds == 2 * play_worlds(config)
+    _, metrics = jax.jit(jax.vmap(make_train(config)))(jax.random.split(jax.random.key(0), 2))
+    valid = np.asarray(metrics["valid"])
+    assert valid.sum() == 4
+    assert (np.asarray(metrics["nonfinite"])[valid] == 0).all()
+    assert (np.asarray(metrics["env_steps"])[valid] > 0).all()
+    assert np.isfinite(np.asarray(metrics["critic_loss"])[valid]).all()
+
+
+def test_physics_is_validated_before_anything_is_built():
+    with pytest.raises(ValueError, match="physics='warp' steps MuJoCo models on backend=mjx"):
+        Config(env="toy", physics="warp")
+    with pytest.raises(ValueError, match="physics='warp' steps MuJoCo models on backend=mjx"):
+        Config(env="swimmer", backend="generalized", physics="warp")
+    with pytest.raises(ValueError, match="physics='bogus' is unknown"):
+        Config(env="hopper", physics="bogus")
+    with pytest.raises(ValueError, match="warp_worlds=-1 must be >= 0"):
+        Config(env="hopper", physics="warp", warp_worlds=-1)
+    assert with_warp_worlds(Config(env="hopper"), 10).warp_worlds == 0  # jax physics: untouched
