@@ -85,7 +85,7 @@ def free_running(env, keys, actions):
 
 def compare(name: str, worlds: int, steps: int, batches, overrides: dict) -> list[dict]:
     env_jax = make_env(name, "mjx", **overrides)
-    env_warp = make_env(name, "mjx", physics="warp", warp_worlds=max(worlds, *batches),
+    env_warp = make_env(name, "mjx", physics="warp", warp_worlds=max((worlds, *batches)),
                         **overrides)
     keys, actions, (before, after) = _states_and_actions(env_jax, jax.random.key(0), worlds, steps)
     q_warp, qd_warp = teacher_forced(env_warp, before, actions)
