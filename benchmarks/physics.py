@@ -55,13 +55,13 @@ def _states_and_actions(env, key, worlds: int, steps: int):
     return keys, actions, locked_call(jax.jit(run), keys, actions)
 
 
-def teacher_forced(env_warp, before, actions):
-    """Warp's next (qpos, qvel) from each of MJX's visited states, leaves [steps, worlds, ..]."""
-    pipeline = env_warp._pipeline
+def teacher_forced(env, before, actions):
+    """`env`'s next (qpos, qvel) from each of MJX's visited states, leaves [steps, worlds, ..]."""
+    pipeline = env._pipeline  # Brax's MJX pipeline module, or our WarpPipeline
 
     def one(q, qd, warm, action):
-        state = pipeline.init(env_warp.sys, q, qd).replace(qacc_warmstart=warm)
-        state = env_warp.pipeline_step(state, action)
+        state = pipeline.init(env.sys, q, qd).replace(qacc_warmstart=warm)
+        state = env.pipeline_step(state, action)
         return state.qpos, state.qvel
 
     fn = jax.jit(jax.vmap(jax.vmap(one)))  # [steps, worlds]
@@ -83,16 +83,22 @@ def free_running(env, keys, actions):
     return locked_call(jax.jit(run), keys, actions)
 
 
-def compare(name: str, worlds: int, steps: int, batches, overrides: dict) -> list[dict]:
+def _one_step_diff(q, qd, want_q, want_qd):
+    """Largest |difference| per state [steps, worlds]: qpos, qvel, qvel over max(1, |qvel|)."""
+    dq = np.abs(np.asarray(q) - np.asarray(want_q)).max(axis=-1)
+    want_qd = np.asarray(want_qd)
+    dqd = np.abs(np.asarray(qd) - want_qd).max(axis=-1)
+    return dq, dqd, dqd / np.maximum(1.0, np.abs(want_qd).max(axis=-1))
+
+
+def compare(name: str, worlds: int, steps: int, batches, overrides: dict,
+            converged: bool = False) -> list[dict]:
     env_jax = make_env(name, "mjx", **overrides)
     env_warp = make_env(name, "mjx", physics="warp", warp_worlds=max((worlds, *batches)),
                         **overrides)
     keys, actions, (before, after) = _states_and_actions(env_jax, jax.random.key(0), worlds, steps)
     q_warp, qd_warp = teacher_forced(env_warp, before, actions)
-    dq = np.abs(np.asarray(q_warp) - np.asarray(after[0])).max(axis=-1)  # [steps, worlds]
-    qd_ref = np.asarray(after[1])
-    dqd = np.abs(np.asarray(qd_warp) - qd_ref).max(axis=-1)
-    dqd_rel = dqd / np.maximum(1.0, np.abs(qd_ref).max(axis=-1))
+    dq, dqd, dqd_rel = _one_step_diff(q_warp, qd_warp, after[0], after[1])  # [steps, worlds]
 
     q_free, r_free = free_running(env_warp, keys, actions)
     drift = np.abs(np.asarray(q_free) - np.asarray(after[0])).max(axis=-1).max(axis=-1)  # [steps]
@@ -110,6 +116,13 @@ def compare(name: str, worlds: int, steps: int, batches, overrides: dict) -> lis
         "return_diff_mean": float(np.abs(returns_warp - returns_jax).mean()),
         "return_jax_mean": float(returns_jax.mean()),
     }
+    if converged:  # both against MJX's JAX solver run to convergence from the same states
+        env_ref = make_env(name, "mjx", 100, 100)
+        ref = teacher_forced(env_ref, before, actions)
+        for label, (q, qd) in (("jax", (after[0], after[1])), ("warp", (q_warp, qd_warp))):
+            _, _, rel = _one_step_diff(q, qd, *ref)
+            fidelity[f"{label}_vs_converged_qvel_rel_mean"] = float(rel.mean())
+            fidelity[f"{label}_vs_converged_qvel_rel_max"] = float(rel.max())
     rows = [fidelity]
     for batch in batches:
         rows.append({
@@ -130,6 +143,8 @@ def make_parser():
     parser.add_argument("--worlds", type=int, default=8)
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--batches", default="11,110", help="step-time batch sizes")
+    parser.add_argument("--converged", action="store_true",
+                        help="also hold both against MJX's solver at 100/100 iterations")
     return parser
 
 
@@ -138,11 +153,15 @@ def main(argv=None):
     batches = tuple(int(b) for b in args.batches.split(",") if b)
     rows = []
     for name in args.envs.split(","):
-        rows += compare(name, args.worlds, args.steps, batches, parse_overrides(args.set))
+        rows += compare(name, args.worlds, args.steps, batches, parse_overrides(args.set),
+                        args.converged)
     print(header())
     print(table([r for r in rows if "worlds" in r],
                 ["env", "worlds", "steps", "qpos_diff_mean", "qpos_diff_max", "qvel_diff_mean",
-                 "qvel_rel_diff_max", "free_apart_step", "return_diff_mean", "return_jax_mean"]))
+                 "qvel_rel_diff_max", "free_apart_step", "return_diff_mean", "return_jax_mean"]
+                + (["jax_vs_converged_qvel_rel_mean", "jax_vs_converged_qvel_rel_max",
+                    "warp_vs_converged_qvel_rel_mean", "warp_vs_converged_qvel_rel_max"]
+                   if args.converged else [])))
     print()
     print(table([r for r in rows if "batch" in r],
                 ["env", "batch", "jax_step_ms", "warp_step_ms", "speedup"]))
