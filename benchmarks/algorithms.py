@@ -15,7 +15,7 @@ minutes; TD3 on hopper needs ~13 for 200k steps) finishes over two calls on the 
 machine, as long as `--runs` lies where files stay between calls (an ignored path such as
 `runs/`, not a carried one). A run saved with other settings (env, algo, seeds, budget,
 `--set`) is refused, not continued. Training seconds add up over the calls (the runner keeps the
-wall-clock of earlier sessions); compile seconds are summed over the calls.
+wall-clock of earlier calls); compile seconds are summed over the calls.
 
     python -m benchmarks.algorithms --env hopper --seeds 3 --total-steps 200000 --out out/algos
 

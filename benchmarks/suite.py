@@ -54,7 +54,7 @@ JOBS.update({  # long ones, each best run alone (--only NAME)
                                     "1,10", "--generations", "1", "--repeats", "1",
                                     "--no-baseline", "--set", "solver_ls_iterations=10"],
 })
-# Issue 5's table (every algorithm, hopper, 200k counted steps, 3 seeds) in calls that fit the
+# The hopper table (every algorithm, hopper, 200k counted steps, 3 seeds) in calls that fit the
 # device's 10-minute limit: one job per algorithm, alone on the card (processes sharing one GPU
 # take turns: on 2026-12-14 CEM-TD3 did 62.6k steps in 121 s alone, 98.9k in 410 s beside CEM), so
 # each row's wall-clock is its own. Each job stops its run at 500 s and reports the steps reached.

@@ -26,7 +26,7 @@ def random_tree(rng: np.random.Generator, lead: tuple[int, ...] = (), scale: flo
 
 
 def reference_tell(mean, var, damp, pop, fitness, config):
-    """The reference's sepCEM.tell, in float64 NumPy (REFERENCE_CODE.md, 'Update')."""
+    """The reference's sepCEM.tell, in float64 NumPy (docs/faithfulness.md, 'variance update')."""
     num_elites = config.num_elites
     order = np.argsort(-np.asarray(fitness, np.float64))  # 1. rank, best first
     damp = config.damp_tau * damp + (1 - config.damp_tau) * config.damp_final  # 2. decay first

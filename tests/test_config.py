@@ -9,7 +9,7 @@ import pytest
 
 from cemrl_jax import Config
 
-# The authors' reference code (../shared/seed/REFERENCE_CODE.md).
+# The authors' reference code (docs/faithfulness.md).
 REFERENCE = {
     "algo": "cem_td3",
     "backend": "mjx",
