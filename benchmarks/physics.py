@@ -31,7 +31,7 @@ from benchmarks.common import (
     write_json,
 )
 from benchmarks.floor import env_step_seconds
-from cemrl_jax.envs import make_env
+from cemrl_jax.envs import make_env, pipeline_overflow
 
 
 def _states_and_actions(env, key, worlds: int, steps: int):
@@ -62,9 +62,11 @@ def teacher_forced(env, before, actions):
     def one(q, qd, warm, action):
         state = pipeline.init(env.sys, q, qd).replace(qacc_warmstart=warm)
         state = env.pipeline_step(state, action)
-        return state.qpos, state.qvel
+        return state.qpos, state.qvel, pipeline_overflow(state)
 
-    fn = jax.jit(jax.vmap(jax.vmap(one)))  # [steps, worlds]
+    # Step by step (lax.map), the worlds of one step vmapped: one call never holds more worlds
+    # than MuJoCo Warp's shared contact buffer was sized for.
+    fn = jax.jit(lambda *xs: jax.lax.map(lambda x: jax.vmap(one)(*x), xs))  # [steps, worlds]
     return locked_call(fn, *before, actions)
 
 
@@ -97,7 +99,7 @@ def compare(name: str, worlds: int, steps: int, batches, overrides: dict,
     env_warp = make_env(name, "mjx", physics="warp", warp_worlds=max((worlds, *batches)),
                         **overrides)
     keys, actions, (before, after) = _states_and_actions(env_jax, jax.random.key(0), worlds, steps)
-    q_warp, qd_warp = teacher_forced(env_warp, before, actions)
+    q_warp, qd_warp, overflow = teacher_forced(env_warp, before, actions)
     dq, dqd, dqd_rel = _one_step_diff(q_warp, qd_warp, after[0], after[1])  # [steps, worlds]
 
     q_free, r_free = free_running(env_warp, keys, actions)
@@ -115,10 +117,11 @@ def compare(name: str, worlds: int, steps: int, batches, overrides: dict,
         "free_apart_step": int(apart[0]) if apart.size else steps,
         "return_diff_mean": float(np.abs(returns_warp - returns_jax).mean()),
         "return_jax_mean": float(returns_jax.mean()),
+        "overflow": bool(np.asarray(overflow).any()),  # True: the table is not to be trusted
     }
     if converged:  # both against MJX's JAX solver run to convergence from the same states
         env_ref = make_env(name, "mjx", 100, 100)
-        ref = teacher_forced(env_ref, before, actions)
+        ref = teacher_forced(env_ref, before, actions)[:2]
         for label, (q, qd) in (("jax", (after[0], after[1])), ("warp", (q_warp, qd_warp))):
             _, _, rel = _one_step_diff(q, qd, *ref)
             fidelity[f"{label}_vs_converged_qvel_rel_mean"] = float(rel.mean())
@@ -158,7 +161,8 @@ def main(argv=None):
     print(header())
     print(table([r for r in rows if "worlds" in r],
                 ["env", "worlds", "steps", "qpos_diff_mean", "qpos_diff_max", "qvel_diff_mean",
-                 "qvel_rel_diff_max", "free_apart_step", "return_diff_mean", "return_jax_mean"]
+                 "qvel_rel_diff_max", "free_apart_step", "return_diff_mean", "return_jax_mean",
+                 "overflow"]
                 + (["jax_vs_converged_qvel_rel_mean", "jax_vs_converged_qvel_rel_max",
                     "warp_vs_converged_qvel_rel_mean", "warp_vs_converged_qvel_rel_max"]
                    if args.converged else [])))

@@ -320,7 +320,12 @@ def use_warp(env: Env, worlds: int, contacts_per_world: int = 0) -> Env:
 
 def physics_overflow(state: State) -> jax.Array:
     """[] bool: MuJoCo Warp dropped contacts or constraints in this step (else False)."""
-    impl = getattr(state.pipeline_state, "_impl", None)
+    return pipeline_overflow(state.pipeline_state)
+
+
+def pipeline_overflow(pipeline_state) -> jax.Array:
+    """`physics_overflow` of a pipeline state (Brax's `State.pipeline_state`)."""
+    impl = getattr(pipeline_state, "_impl", None)
     overflow = getattr(impl, "overflow", None)
     if overflow is None:
         return jnp.bool_(False)
