@@ -92,12 +92,12 @@ def learner_step_seconds(config: Config, obs_size: int, action_size: int, steps:
     num_steps = jnp.int32(steps)  # traced, as in train.py (a while loop, not a static scan)
 
     def critic_seed(c, b, a, n):
-        return train_lib.critic_block(td3, config, key, c, b, a, n)[0]
+        return train_lib.critic_block(td3, config, key, c, b, a, n, steps)[0]
 
     def actor_seed(a, c, b, n):
         keys = jax.random.split(key, config.num_learners)
         return jax.vmap(
-            lambda k, p: train_lib.actor_block(td3, config, k, p, c, b, n)[0]
+            lambda k, p: train_lib.actor_block(td3, config, k, p, c, b, n, steps)[0]
         )(keys, a)
 
     critic_fn = jax.jit(jax.vmap(critic_seed, in_axes=(0, 0, 0, None)))

@@ -123,10 +123,11 @@ def phases(config: Config, repeats: int = 3, num_seeds: int = 1) -> dict:
 
         def critic_only(critic, buffer, learners, actor_steps):
             n = actor_steps // config.num_learners
+            max_n = train_lib.block_step_bound(config) // config.num_learners
 
             def block(c, inputs):
                 k, a = inputs
-                c, _ = train_lib.critic_block(td3, config, k, c, buffer, a, n)
+                c, _ = train_lib.critic_block(td3, config, k, c, buffer, a, n, max_n)
                 return c, c.params
 
             return jax.lax.scan(block, critic, (jax.random.split(key, config.num_learners),

@@ -70,6 +70,9 @@ class Config:
     # --- speed (never changes results) ---------------------------------------------------------
     loop_unroll: int = 8  # gradient steps per while-loop iteration (masked tail: the same steps)
     flat_optimizer: bool = False  # Adam over one flat vector (optax.flatten): fewer kernels
+    # Draw a whole gradient block's minibatch indices (and target noise) before its loop instead
+    # of step by step; step i draws from fold_in(block key, i) either way, so the numbers agree.
+    presample_draws: bool = False
     # --- variants of the paper's appendices (all off in its main runs) ---------------------------
     importance_mixing: bool = False  # reuse previous CEM-only samples (Appendix B, Algorithm 2)
     action_noise: bool = False  # each learner also plays one noisy episode (Appendix C, n_noisy)

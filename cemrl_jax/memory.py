@@ -33,8 +33,13 @@ def estimate_bytes(config: Config, obs_size: int, action_size: int, num_seeds: i
     buffer = replay.nbytes(config.buffer_size, obs_size, action_size) if config.uses_critic else 0
     rows = config.pop_size + config.num_eval_episodes
     trajectories = 4 * rows * config.episode_length * (2 * obs_size + action_size + 3)
+    draws = 0
+    if config.presample_draws and config.uses_critic:  # a block's indices (and noise) up front
+        steps = config.episodes_per_generation * config.episode_length  # train.block_step_bound
+        learners = max(config.num_learners, 1)
+        draws = 4 * config.batch_size * (learners * steps + steps // learners * (1 + action_size))
     # The buffer insert may hold one extra copy of the buffer; trajectories a few copies.
-    per_seed = 2 * buffer + 4 * trajectories + params
+    per_seed = 2 * buffer + 4 * trajectories + params + draws
     return num_seeds * per_seed
 
 

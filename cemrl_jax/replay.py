@@ -75,7 +75,16 @@ def add(state: ReplayState, batch: Transition, mask: jax.Array) -> ReplayState:
     )
 
 
+def sample_indices(key: jax.Array, state: ReplayState, batch_size: int) -> jax.Array:
+    """`batch_size` slots drawn uniformly with replacement from the filled ones, [batch_size]."""
+    return jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
+
+
+def take(state: ReplayState, idx: jax.Array) -> Transition:
+    """The transitions at slots `idx` (any shape), every leaf [*idx.shape, ...]."""
+    return jax.tree.map(lambda x: x[idx], state.data)
+
+
 def sample(key: jax.Array, state: ReplayState, batch_size: int) -> Transition:
     """`batch_size` transitions drawn uniformly with replacement from the filled slots."""
-    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
-    return jax.tree.map(lambda x: x[idx], state.data)
+    return take(state, sample_indices(key, state, batch_size))

@@ -1,9 +1,10 @@
 """The vectorised gradient phase equals the reference's sequential loop over the learners.
 
-Reference (docs/faithfulness.md, 'gradient schedule'): for learner i = 0..L-1 in turn, actor_steps // L
-critic steps with target actions from learner i as sampled, then actor_steps actor steps of
-learner i from a fresh Adam against the critic as it is now. `train.gradient_phase` runs the critic
-blocks in a `lax.scan` and the actor blocks at once under `jax.vmap`.
+Reference (docs/faithfulness.md, 'gradient schedule'): for learner i = 0..L-1 in turn,
+actor_steps // L critic steps with target actions from learner i as sampled, then actor_steps
+actor steps of learner i from a fresh Adam against the critic as it is now.
+`train.gradient_phase` runs the critic blocks in a `lax.scan` and the actor blocks at once under
+`jax.vmap`. Step i of a block draws its minibatch (and target noise) from fold_in(block key, i).
 """
 
 from __future__ import annotations
@@ -33,21 +34,20 @@ def sequential_phase(td3, config, key, learners, critic, buffer, actor_steps, fi
     actor_keys = jax.random.split(key_actor, num_learners)
     update_critic, update_actor = jax.jit(td3.update_critic), jax.jit(td3.update_actor)
     sample = jax.jit(replay.sample, static_argnums=2)
-    split2, split3 = jax.jit(jax.random.split), jax.jit(lambda k: jax.random.split(k, 3))
+    fold_in, split = jax.jit(jax.random.fold_in), jax.jit(jax.random.split)
     trained = []
     for i in range(num_learners):
         learner = jax.tree.map(lambda x, i=i: x[i], learners)
-        key_i = critic_keys[i]
-        for _ in range(actor_steps // num_learners):  # critic block i
-            key_i, key_batch, key_noise = split3(key_i)
-            batch = sample(key_batch, buffer, config.batch_size)
-            critic, _ = update_critic(key_noise, critic, learner, batch)  # learner i as sampled
+        key_batch, key_noise = split(critic_keys[i])
+        for step in range(actor_steps // num_learners):  # critic block i
+            batch = sample(fold_in(key_batch, step), buffer, config.batch_size)
+            # learner i as sampled
+            critic, _ = update_critic(fold_in(key_noise, step), critic, learner, batch)
         against = critic.params if final_critic is None else final_critic
         actor = td3.init_actor(learner)  # a fresh Adam
-        key_i = actor_keys[i]
-        for _ in range(actor_steps):  # actor block i, against the critic after block i
-            key_i, key_batch = split2(key_i)
-            batch = sample(key_batch, buffer, config.batch_size)
+        key_batch, _ = split(actor_keys[i])
+        for step in range(actor_steps):  # actor block i, against the critic after block i
+            batch = sample(fold_in(key_batch, step), buffer, config.batch_size)
             actor, _ = update_actor(actor, against, batch)
         trained.append(actor.params)
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trained), critic

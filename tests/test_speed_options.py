@@ -1,4 +1,5 @@
-"""Speed options compute the same thing: `loop_unroll` (default 8) and `flat_optimizer`.
+"""Speed options compute the same thing: `loop_unroll` (default 8), `flat_optimizer`,
+`presample_draws`, and the actor loss evaluating head 1 of the critic only.
 
 `loop_unroll` (fewer while-loop round trips on a GPU) computes the same steps.
 The unrolled loop runs `unroll` steps per iteration and keeps a step only where its index is below
@@ -9,6 +10,8 @@ exact equality for the loop itself and a tight tolerance for whole generations.
 """
 
 from __future__ import annotations
+
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -99,3 +102,100 @@ def test_flat_optimizer_is_the_same_adam():
     assert opt_leaves[1] < opt_leaves[0]  # the flat Adam keeps one vector per moment
     for a, b in zip(*results, strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-8)
+
+
+def _phase_inputs(config, num=200):
+    from cemrl_jax import replay
+    from cemrl_jax.networks import make_actor, make_critic
+    from cemrl_jax.replay import Transition
+    from cemrl_jax.td3 import make_td3
+
+    actor, critic_net = make_actor(config, 2), make_critic(config)
+    td3 = make_td3(config, actor, critic_net)
+    k = jax.random.split(jax.random.PRNGKey(7), 6)
+    data = Transition(
+        obs=jax.random.normal(k[0], (num, 2)),
+        action=jax.random.uniform(k[1], (num, 2), minval=-1, maxval=1),
+        reward=jax.random.normal(k[2], (num,)),
+        next_obs=jax.random.normal(k[3], (num, 2)),
+        done=(jax.random.uniform(k[4], (num,)) < 0.1).astype(jnp.float32),
+    )
+    buffer = replay.add(replay.init(config.buffer_size, 2, 2), data, jnp.ones(num, bool))
+    return td3, actor, critic_net, buffer, k[5]
+
+
+def test_presampled_draws_are_the_step_by_step_draws():
+    """block_draws: step i's indices and noise are the same bits drawn up front or in the loop."""
+    from cemrl_jax.train import block_draws
+
+    config = tiny_config()
+    td3, _, _, buffer, key = _phase_inputs(config)
+    noise_fn = lambda k: td3.target_noise(k, config.batch_size)  # noqa: E731
+    max_steps = 9
+
+    @partial(jax.jit, static_argnums=0)
+    def all_draws(presample):
+        draw = block_draws(
+            config.replace(presample_draws=presample), key, buffer, max_steps, noise_fn
+        )
+        return jax.lax.map(draw, jnp.arange(max_steps))
+
+    (batch_a, noise_a), (batch_b, noise_b) = all_draws(False), all_draws(True)
+    for a, b in zip(
+        jax.tree.leaves((batch_a, noise_a)), jax.tree.leaves((batch_b, noise_b)), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # And the steps draw differently from one another (a draw that ignored i would pass above).
+    assert not np.array_equal(np.asarray(batch_a.obs[0]), np.asarray(batch_a.obs[1]))
+    assert not np.array_equal(np.asarray(noise_a[0]), np.asarray(noise_a[1]))
+    assert float(jnp.abs(noise_a).max()) <= config.noise_clip
+
+
+@pytest.mark.parametrize("algo", ["cem_td3", "cem_ddpg"])
+def test_presampled_training_equals_the_plain_loop(algo):
+    state_1, rows_1 = _generations(algo, unroll=3)
+    trainer = make_trainer(
+        tiny_config(algo=algo, loop_unroll=3, start_steps=20, presample_draws=True)
+    )
+    state_p = trainer.init(jax.random.PRNGKey(0))
+    step = jax.jit(trainer.step)
+    rows_p = []
+    for _ in range(3):
+        state_p, metrics = step(state_p)
+        rows_p.append(metrics)
+    assert max(int(m["critic_steps"]) for m in rows_p) > 0
+    leaves_1, leaves_p = jax.tree.leaves((state_1, rows_1)), jax.tree.leaves((state_p, rows_p))
+    for a, b in zip(leaves_1, leaves_p, strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.dtype.kind == "f":  # the same arithmetic; XLA may fuse the loop body differently
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+        else:
+            np.testing.assert_array_equal(a, b)
+
+
+def test_actor_loss_uses_head_one_only_and_matches_both_heads():
+    """The Q1-only actor loss = -mean of head 1 of the full twin critic, value and gradient."""
+    config = tiny_config()
+    td3, actor, critic_net, buffer, key = _phase_inputs(config)
+    from cemrl_jax import replay
+
+    batch = replay.sample(key, buffer, 32)
+    obs, act = jnp.zeros((2,)), jnp.zeros((2,))
+    actor_params = actor.init(jax.random.PRNGKey(1), obs)
+    critic_params = critic_net.init(jax.random.PRNGKey(2), obs, act)
+
+    def both_heads(p):
+        return -critic_net.apply(critic_params, batch.obs, actor.apply(p, batch.obs))[0].mean()
+
+    loss, grads = jax.value_and_grad(td3.actor_loss)(actor_params, critic_params, batch)
+    want, want_grads = jax.value_and_grad(both_heads)(actor_params)
+    np.testing.assert_allclose(loss, want, rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(want_grads), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+
+    # Head 2 has no part in it: scrambling it leaves the loss unchanged; scrambling head 1 not.
+    def scramble(head):
+        return jax.tree.map(lambda p: p.at[head].multiply(-3.0), critic_params)
+
+    assert float(td3.actor_loss(actor_params, scramble(1), batch)) == float(loss)
+    assert float(td3.actor_loss(actor_params, scramble(0), batch)) != float(loss)
