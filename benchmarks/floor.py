@@ -30,7 +30,7 @@ from benchmarks.common import (
     write_json,
 )
 from cemrl_jax import Config, replay
-from cemrl_jax import train as train_lib
+from cemrl_jax.algos import gradient_schedule
 from cemrl_jax.envs import env_from_config, observation_size, with_warp_worlds
 from cemrl_jax.networks import make_actor, make_critic
 from cemrl_jax.td3 import make_td3
@@ -92,12 +92,12 @@ def learner_step_seconds(config: Config, obs_size: int, action_size: int, steps:
     num_steps = jnp.int32(steps)  # traced, as in train.py (a while loop, not a static scan)
 
     def critic_seed(c, b, a, n):
-        return train_lib.critic_block(td3, config, key, c, b, a, n, steps)[0]
+        return gradient_schedule.critic_block(td3, config, key, c, b, a, n, steps)[0]
 
     def actor_seed(a, c, b, n):
         keys = jax.random.split(key, config.num_learners)
         return jax.vmap(
-            lambda k, p: train_lib.actor_block(td3, config, k, p, c, b, n, steps)[0]
+            lambda k, p: gradient_schedule.actor_block(td3, config, k, p, c, b, n, steps)[0]
         )(keys, a)
 
     critic_fn = jax.jit(jax.vmap(critic_seed, in_axes=(0, 0, 0, None)))

@@ -31,7 +31,8 @@ from benchmarks.common import (
     write_json,
 )
 from benchmarks.floor import env_step_seconds
-from cemrl_jax.envs import make_env, pipeline_overflow
+from cemrl_jax.envs import make_env
+from cemrl_jax.rollout import pipeline_overflow
 
 
 def _states_and_actions(env, key, worlds: int, steps: int):

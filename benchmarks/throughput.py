@@ -43,7 +43,7 @@ from benchmarks.floor import (
 )
 from cemrl_jax import Config, make_trainer, replay
 from cemrl_jax import cem as cem_lib
-from cemrl_jax import train as train_lib
+from cemrl_jax.algos import cem_rl, gradient_schedule
 from cemrl_jax.envs import env_from_config, observation_size, with_warp_worlds
 from cemrl_jax.networks import make_critic
 from cemrl_jax.td3 import make_td3
@@ -108,7 +108,7 @@ def phases(config: Config, repeats: int = 3, num_seeds: int = 1) -> dict:
     pop = locked_call(jax.jit(jax.vmap(cem.ask)), keys, state.cem)
     out = {}
 
-    play = jax.jit(jax.vmap(lambda k, p, m: train_lib.play(config, env, actor, k, p, m)))
+    play = jax.jit(jax.vmap(lambda k, p, m: cem_rl.play(config, env, actor, k, p, m)))
     out["rollouts_s"] = median_time(play, keys, pop, state.cem.mean, repeats=repeats)
     pop_eps, _ = locked_call(play, keys, pop, state.cem.mean)
     add = jax.jit(jax.vmap(replay.add))
@@ -123,18 +123,20 @@ def phases(config: Config, repeats: int = 3, num_seeds: int = 1) -> dict:
 
         def critic_only(critic, buffer, learners, actor_steps):
             n = actor_steps // config.num_learners
-            max_n = train_lib.block_step_bound(config) // config.num_learners
+            max_n = gradient_schedule.block_step_bound(config) // config.num_learners
 
             def block(c, inputs):
                 k, a = inputs
-                c, _ = train_lib.critic_block(td3, config, k, c, buffer, a, n, max_n)
+                c, _ = gradient_schedule.critic_block(td3, config, k, c, buffer, a, n, max_n)
                 return c, c.params
 
             return jax.lax.scan(block, critic, (jax.random.split(key, config.num_learners),
                                                 learners))
 
         def gradient(k, critic, buffer, learners, actor_steps):
-            return train_lib.gradient_phase(td3, config, k, learners, critic, buffer, actor_steps)
+            return gradient_schedule.gradient_phase(
+                td3, config, k, learners, critic, buffer, actor_steps
+            )
 
         args = (state.critic, state.replay, learners, state.actor_steps)
         out["critic_blocks_s"] = median_time(jax.jit(jax.vmap(critic_only)), *args,

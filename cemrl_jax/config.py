@@ -1,8 +1,12 @@
 """The one configuration object of a run: a flat, frozen, validated dataclass.
 
 Defaults are the values of the authors' reference code (Pourchot & Sigaud, 2019); every field can
-be overridden as `key=value` from the command line (see `experiments/`). Validation happens in
-`__post_init__`, so a bad value raises a `ValueError` naming the field before anything compiles.
+be overridden as `key=value` from the command line (see `experiments/`). An algorithm's spec
+(`cemrl_jax.algos`) may bring its own defaults: `Config(algo="erl")` gets ERL's, and any value the
+caller passes wins. Validation happens when a Config is built, so a bad value raises a
+`ValueError` naming the field before anything compiles; the checks that belong to one algorithm
+are its spec's, and the environment (name, backend, physics) is checked where environments are
+made (`cemrl_jax.envs.check_env`, called by `make_trainer`), so building a Config imports no Brax.
 """
 
 from __future__ import annotations
@@ -12,14 +16,16 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-ALGOS = ("cem_td3", "cem_ddpg", "cem", "td3", "multi_td3", "erl")
-IMPLEMENTED_ALGOS = ("cem_td3", "cem_ddpg", "cem", "td3", "multi_td3", "erl")
+BACKENDS = ("mjx", "generalized", "positional", "spring")  # Brax's physics pipelines
+PHYSICS = ("jax", "warp")  # MJX's implementations: its JAX code, or MuJoCo Warp
+# The appendices' variants (bool fields): an algorithm's spec lists the ones it implements.
+VARIANTS = ("importance_mixing", "action_noise")
 WEIGHTS = ("log", "uniform")
 VAR_SCALES = ("reference", "paper")
 ACTIVATIONS = ("tanh", "relu")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Config:
     # --- task -------------------------------------------------------------------------------
     algo: str = "cem_td3"  # cem_td3 (the paper's CEM-RL) | cem_ddpg | cem | td3 | multi_td3 | erl
@@ -102,26 +108,28 @@ class Config:
         _check_types(self)
         _check_values(self)
 
-    # --- derived values -------------------------------------------------------------------------
+    # --- derived values (the algorithm's spec says) ----------------------------------------------
+    @property
+    def spec(self):
+        """The `cemrl_jax.algos.AlgoSpec` of `algo`."""
+        from cemrl_jax import algos  # the registry imports its algorithms on first use
+
+        return algos.get(self.algo)
+
     @property
     def twin_critic(self) -> bool:
         """TD3 keeps two critics (clipped double Q); DDPG keeps one."""
-        return self.algo not in ("cem_ddpg", "erl")
+        return self.spec.twin_critic
 
     @property
     def uses_critic(self) -> bool:
-        return self.algo != "cem" and (self.num_learners > 0 or self.algo in ("td3", "erl"))
+        """The algorithm keeps a critic and a replay buffer."""
+        return self.spec.uses_critic(self)
 
     @property
     def episodes_per_generation(self) -> int:
         """Counted episodes one `step` plays at least (importance mixing's reused ones aside)."""
-        if self.algo == "td3":
-            return 1
-        if self.algo == "multi_td3":
-            return self.num_learners
-        if self.algo == "erl":
-            return self.pop_size * self.erl_num_evals + 1
-        return self.pop_size + (self.num_learners if self.action_noise else 0)
+        return self.spec.episodes_per_generation(self)
 
     @property
     def generation_bound(self) -> int:
@@ -135,17 +143,35 @@ class Config:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> Config:
-        """Builds a Config, rejecting unknown keys with the list of valid ones."""
+        """Builds a Config, rejecting unknown keys with the list of valid ones.
+
+        A value of None means "not set": the field takes the algorithm's default, else Config's
+        (the command line's base node leaves the fields that algorithms set to None).
+        """
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(
                 f"unknown config key(s) {unknown}; valid keys are: {', '.join(sorted(known))}"
             )
-        return cls(**values)
+        return cls(**{k: v for k, v in values.items() if v is not None})
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+_dataclass_init = Config.__init__
+
+
+def _init_with_the_algorithms_defaults(self, **values: Any) -> None:
+    from cemrl_jax import algos
+
+    algo = values.get("algo", Config.algo)
+    _dataclass_init(self, **{**algos.defaults(algo), **values})
+
+
+_init_with_the_algorithms_defaults.__doc__ = _dataclass_init.__doc__
+Config.__init__ = _init_with_the_algorithms_defaults
 
 
 def _expected_type(field: dataclasses.Field) -> Any:
@@ -183,29 +209,17 @@ def _require(condition: bool, message: str) -> None:
 
 def _check_variants(c: Config) -> None:
     """The appendices' variants and the baselines' own fields."""
-    _require(
-        not c.importance_mixing or c.algo in ("cem_td3", "cem_ddpg", "cem"),
-        f"importance_mixing=True applies to algo=cem, cem_td3 or cem_ddpg, not algo={c.algo}",
-    )
-    _require(
-        not c.importance_mixing or c.algo == "cem" or c.num_learners < c.pop_size,
-        f"importance_mixing=True needs CEM-only individuals: num_learners={c.num_learners} "
-        f"must be < pop_size={c.pop_size}",
-    )
-    _require(
-        not c.action_noise or c.algo in ("cem_td3", "cem_ddpg"),
-        f"action_noise=True needs learners: algo=cem_td3 or cem_ddpg, not algo={c.algo} "
-        "(td3 and multi_td3 always explore with action_noise_std)",
-    )
+    for name in VARIANTS:
+        _require(
+            not getattr(c, name) or name in c.spec.variants,
+            f"{name}=True does not apply to algo={c.algo}; the algorithms that implement it: "
+            f"{_implementing(name)}",
+        )
     _require(
         math.isfinite(c.action_noise_std) and c.action_noise_std >= 0,
         f"action_noise_std={c.action_noise_std} must be finite and >= 0",
     )
     _require(c.policy_delay >= 1, f"policy_delay={c.policy_delay} must be >= 1")
-    _require(
-        c.algo != "multi_td3" or c.num_learners >= 1,
-        f"num_learners={c.num_learners} (the number of actors) must be >= 1 for algo=multi_td3",
-    )
     for name in (
         "erl_elite_fraction",
         "erl_crossover_prob",
@@ -227,20 +241,18 @@ def _check_variants(c: Config) -> None:
     _require(
         c.erl_tournament_size >= 1, f"erl_tournament_size={c.erl_tournament_size} must be >= 1"
     )
-    _require(
-        c.algo != "erl" or max(1, int(c.erl_elite_fraction * c.pop_size)) < c.pop_size,
-        f"erl_elite_fraction={c.erl_elite_fraction} leaves no offspring in pop_size={c.pop_size}",
-    )
     _require(c.erl_sync_period >= 1, f"erl_sync_period={c.erl_sync_period} must be >= 1")
     _require(c.erl_num_evals >= 1, f"erl_num_evals={c.erl_num_evals} must be >= 1")
 
 
+def _implementing(variant: str) -> str:
+    from cemrl_jax import algos
+
+    return ", ".join(n for n in algos.names() if variant in algos.get(n).variants) or "none"
+
+
 def _check_values(c: Config) -> None:
-    _require(c.algo in ALGOS, f"algo={c.algo!r} is unknown; choose one of {ALGOS}")
-    _require(
-        c.algo in IMPLEMENTED_ALGOS,
-        f"algo={c.algo!r} is not available yet; available: {IMPLEMENTED_ALGOS}",
-    )
+    spec = c.spec  # raises for an unknown algo, listing the registered ones
     _require(c.episode_length >= 1, f"episode_length={c.episode_length} must be >= 1")
     _require(c.total_steps >= 1, f"total_steps={c.total_steps} must be >= 1")
     _require(c.start_steps >= 0, f"start_steps={c.start_steps} must be >= 0")
@@ -271,10 +283,6 @@ def _check_values(c: Config) -> None:
         not c.elitism or c.num_learners < c.pop_size,
         f"num_learners={c.num_learners} must be < pop_size={c.pop_size} when elitism=True "
         "(the elite takes the last, CEM-only, slot)",
-    )
-    _require(
-        c.algo not in ("cem_td3", "cem_ddpg") or c.num_learners >= 1,
-        f"num_learners={c.num_learners} must be >= 1 for algo={c.algo} (use algo=cem for none)",
     )
     for name in ("sigma_init", "actor_lr", "critic_lr", "tau"):
         value = getattr(c, name)
@@ -310,8 +318,7 @@ def _check_values(c: Config) -> None:
         f"count up to {one_generation:,}, so the run would stop after its first generation; "
         "raise total_steps or lower episode_length or pop_size",
     )
+    _require(c.backend in BACKENDS, f"backend={c.backend!r} is unknown; valid: {BACKENDS}")
+    _require(c.physics in PHYSICS, f"physics={c.physics!r} is unknown; valid: {PHYSICS}")
     _check_variants(c)
-    # Imported here: envs imports brax, and only this check needs it.
-    from cemrl_jax.envs import check_env
-
-    check_env(c.env, c.backend, c.physics)
+    spec.check(c)

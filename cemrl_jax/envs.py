@@ -1,6 +1,8 @@
 """Environments: Brax by name, plus pure-JAX toy environments with the same interface.
 
-This is the only module that knows about Brax. Every environment is a `brax.envs.base.Env`:
+This is the only module that imports Brax (with the toy tasks below): the rest of the package
+meets environments through it, imported where one is made, so `Config` and the algorithms import
+without Brax. Every environment is a `brax.envs.base.Env`:
 `reset(key) -> State`, `step(state, action) -> State`, `observation_size`, `action_size`. We use the
 raw (unwrapped) environments: the rollout owns the time limit and the validity mask, so no
 auto-reset or episode wrapper is needed. `State.done` is a true termination only.
@@ -26,6 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 from brax import envs as brax_envs
 from brax.envs.base import Env, State
+
+from cemrl_jax.rollout import SOLVER_LIMIT_BITS
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")
 PHYSICS = ("jax", "warp")  # MJX's implementations: its JAX code, or MuJoCo Warp
@@ -157,10 +161,8 @@ def make_env(
 
 
 def play_worlds(config) -> int:
-    """Most episodes one seed plays in one physics batch, for any algorithm (an upper bound)."""
-    return (
-        config.pop_size * config.erl_num_evals + config.num_learners + config.num_eval_episodes + 1
-    )
+    """Episodes one seed plays in one physics batch (the algorithm's spec says how many)."""
+    return config.spec.play_rows(config)
 
 
 def with_warp_worlds(config, num_seeds: int):
@@ -213,7 +215,6 @@ def _copy_options(mj_model, opt) -> None:
 
 # MuJoCo Warp's OverflowType bits for "the solver stopped at its iteration limit" (ITERATIONS,
 # LS_ITERATIONS): an accuracy setting, not a lost contact; every other bit is a full buffer.
-_SOLVER_LIMIT_BITS = (1 << 9) | (1 << 10)
 
 
 class WarpPipeline:
@@ -246,7 +247,7 @@ class WarpPipeline:
         model = mjx.put_model(mj_model, impl="warp")
         # Print buffer overflows only, not "solver iterations limit reached": Brax's ant runs 1
         # Newton iteration by design. `physics_overflow` reads the buffer bits as a guard.
-        warn = int(mjwarp_types.OverflowType.ALL & ~_SOLVER_LIMIT_BITS)
+        warn = int(mjwarp_types.OverflowType.ALL & ~SOLVER_LIMIT_BITS)
         self.model = model.replace(
             opt=model.opt.replace(_impl=model.opt._impl.replace(warn_overflow=warn))
         )
@@ -316,17 +317,3 @@ def use_warp(env: Env, worlds: int, contacts_per_world: int = 0) -> Env:
         )
     env._pipeline = WarpPipeline(env, worlds, contacts_per_world)
     return env
-
-
-def physics_overflow(state: State) -> jax.Array:
-    """[] bool: MuJoCo Warp dropped contacts or constraints in this step (else False)."""
-    return pipeline_overflow(state.pipeline_state)
-
-
-def pipeline_overflow(pipeline_state) -> jax.Array:
-    """`physics_overflow` of a pipeline state (Brax's `State.pipeline_state`)."""
-    impl = getattr(pipeline_state, "_impl", None)
-    overflow = getattr(impl, "overflow", None)
-    if overflow is None:
-        return jnp.bool_(False)
-    return jnp.any((overflow & ~_SOLVER_LIMIT_BITS) != 0)

@@ -27,11 +27,12 @@ def estimate_bytes(config: Config, obs_size: int, action_size: int, num_seeds: i
     critic = num_critics * _mlp_params(
         [obs_size + action_size, *config.critic_hidden, 1], config.layer_norm
     )
-    # CEM mean, var, elite, the population, its evaluation copies and the learners' Adam (x3).
-    actor_copies = 3 + config.pop_size + config.num_eval_episodes + 3 * config.num_learners
+    # CEM mean, var, elite (or the baselines' targets), one per episode of the batch, the
+    # learners' Adam (x3).
+    actor_copies = 3 + config.spec.play_rows(config) + 3 * config.num_learners
     params = 4 * (actor * actor_copies + critic * (4 + config.num_learners))
     buffer = replay.nbytes(config.buffer_size, obs_size, action_size) if config.uses_critic else 0
-    rows = config.pop_size + config.num_eval_episodes
+    rows = config.spec.play_rows(config)  # the episodes of one generation's physics batch
     trajectories = 4 * rows * config.episode_length * (2 * obs_size + action_size + 3)
     draws = 0
     if config.presample_draws and config.uses_critic:  # a block's indices (and noise) up front

@@ -9,18 +9,42 @@ leave the scan: never the stacked physics states.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env
 from flax import struct
 
-from cemrl_jax.envs import physics_overflow
 from cemrl_jax.replay import Transition
+
+if TYPE_CHECKING:
+    from brax.envs.base import Env
 
 Params = Any
 PolicyFn = Callable[[Params, jax.Array], jax.Array]  # (params, obs [obs_size]) -> [action_size]
+
+
+# MuJoCo Warp's overflow bits for "solver iteration limit reached": not a loss of contacts or
+# constraints (Brax's ant runs one Newton iteration by design), so never an overflow here.
+SOLVER_LIMIT_BITS = (1 << 9) | (1 << 10)
+
+
+def pipeline_overflow(pipeline_state) -> jax.Array:
+    """[] bool: MuJoCo Warp dropped contacts or constraints in this physics state (else False).
+
+    Reads the Warp data's `overflow` bits (`cemrl_jax.envs.WarpPipeline`); MJX's JAX physics and
+    the toy tasks have none.
+    """
+    impl = getattr(pipeline_state, "_impl", None)
+    overflow = getattr(impl, "overflow", None)
+    if overflow is None:
+        return jnp.bool_(False)
+    return jnp.any((overflow & ~SOLVER_LIMIT_BITS) != 0)
+
+
+def physics_overflow(state) -> jax.Array:
+    """`pipeline_overflow` of a Brax `State`."""
+    return pipeline_overflow(state.pipeline_state)
 
 
 @struct.dataclass

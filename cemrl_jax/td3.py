@@ -9,7 +9,7 @@ Actor step (against a fixed critic, no policy delay):
 DDPG variant (`twin_critic=False`): one critic, no target noise,
     y = r + discount (1-d) Q'(s', pi_i(s')).
 
-Everything here acts on one learner; `train.py` owns the vmap over learners.
+Everything here acts on one learner; `algos/cem_rl.py` owns the vmap over learners.
 """
 
 from __future__ import annotations

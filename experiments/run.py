@@ -30,7 +30,8 @@ DETERMINISTIC_FLAG = "--xla_gpu_deterministic_ops=true"
 
 with contextlib.redirect_stdout(io.StringIO()):  # mujoco prints "Failed to import warp" here
     import cemrl_jax  # noqa: F401
-from cemrl_jax.config import ALGOS, Config  # noqa: E402
+from cemrl_jax import algos  # noqa: E402
+from cemrl_jax.config import Config  # noqa: E402
 from experiments.runner import (  # noqa: E402
     EXIT_USAGE,
     Runner,
@@ -54,7 +55,11 @@ def fail(message: str) -> None:
 
 
 def group_options(group: str) -> list[str]:
-    return sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
+    """The presets of `group`; for `algo`, every registered algorithm too (a preset is optional)."""
+    presets = {p.stem for p in (CONF_DIR / group).glob("*.yaml")}
+    if group == "algo":
+        presets |= set(algos.names())
+    return sorted(presets)
 
 
 def _did_you_mean(word: str, choices) -> str:
@@ -97,11 +102,6 @@ def check_overrides(argv: list[str]) -> None:
             for value in values:
                 if value in available:
                     continue
-                if key == "algo" and value in ALGOS:
-                    raise UsageError(
-                        f"algo={value!r} has no preset in experiments/conf/algo yet; "
-                        f"available: {', '.join(available)}"
-                    )
                 raise UsageError(
                     f"{key}={value!r} is unknown{_did_you_mean(value, available)}; "
                     f"choose one of: {', '.join(available)}"
@@ -215,11 +215,19 @@ def _register_hydra() -> None:
     from hydra.core.config_store import ConfigStore
     from omegaconf import OmegaConf
 
+    # A field some algorithm sets is None here ("not set"): Config then takes the chosen
+    # algorithm's default, or its own, unless a preset or the command line gives a value.
+    set_by_algorithms = {key for name in algos.names() for key in algos.get(name).defaults}
     defaults = {}
     for field in dataclasses.fields(Config):
-        value = field.default
+        value = None if field.name in set_by_algorithms else field.default
         defaults[field.name] = list(value) if isinstance(value, tuple) else value
-    ConfigStore.instance().store(name="cemrl_config", node=defaults)
+    store = ConfigStore.instance()
+    store.store(name="cemrl_config", node=defaults)
+    presets = {p.stem for p in (CONF_DIR / "algo").glob("*.yaml")}
+    for name in algos.names():  # an algorithm registered without a preset file gets `algo: name`
+        if name not in presets:
+            store.store(group="algo", name=name, node={"algo": name}, package="_global_")
 
     def seeds(seed, num_seeds):
         return f"seed{seed}" if num_seeds == 1 else f"seed{seed}-{seed + num_seeds - 1}"

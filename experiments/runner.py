@@ -33,6 +33,7 @@ import numpy as np
 import yaml
 
 import cemrl_jax
+from cemrl_jax import core, guards
 from cemrl_jax.checkpoint import Checkpointer, save_policy
 from cemrl_jax.config import Config
 from cemrl_jax.envs import TOY_ENVS, with_warp_worlds
@@ -136,15 +137,11 @@ def make_driver(options: RunOptions, trainer):
     guard = options.num_seeds > 1 or options.chunk > 1
 
     def one_generation(state, budget):
-        active = state.total_steps < budget
         if not guard:  # the loop never calls past the budget, so nothing to freeze
+            active = core.within_budget(state, budget)
             new_state, metrics = trainer.step(state)
-        else:
-            shapes = jax.eval_shape(trainer.step, state)[1]
-            zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-            new_state, metrics = jax.lax.cond(
-                active, trainer.step, lambda s: (s, zeros), state
-            )  # a finished seed keeps its state
+        else:  # a finished seed keeps its state
+            new_state, metrics, active = core.step_within_budget(trainer.step, state, budget)
         counters = {"generation": new_state.generation, "env_steps": new_state.total_steps}
         return new_state, {**counters, **metrics, "active": active}
 
@@ -290,20 +287,8 @@ def quiet_libraries() -> None:
     warnings.filterwarnings("ignore", message="Brax System, piplines and environments")
 
 
-def _policy_params(state) -> Any | None:
-    """The actor to deploy: the CEM mean for CEM-RL; `policy_params` for other trainers."""
-    cem = getattr(state, "cem", None)
-    if cem is not None:
-        return cem.mean
-    return getattr(state, "policy_params", None)
-
-
 def _describe_nonfinite(mask: int) -> list[str]:
-    try:
-        from cemrl_jax.guards import describe
-    except ImportError:
-        return [f"bitmask {mask:#x}"]
-    return list(describe(mask)) or [f"bitmask {mask:#x}"]
+    return list(guards.describe(mask)) or [f"bitmask {mask:#x}"]
 
 
 def config_changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
@@ -682,10 +667,7 @@ class Runner:
             self.logger.flush()
 
     def _save_policy(self, state=None) -> None:
-        params = _policy_params(self._full_state() if state is None else state)
-        if params is None:
-            log.warning(f"warning: algo={self.config.algo} exposes no policy; none saved")
-            return
+        params = self.config.spec.policy(self._full_state() if state is None else state)
         config, env, actor = self.config, self.env, self.trainer.actor
         info = {
             "env": config.env,

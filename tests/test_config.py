@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import subprocess
+import sys
 
 import pytest
 
-from cemrl_jax import Config
+from cemrl_jax import Config, make_trainer
 
 # The authors' reference code (docs/faithfulness.md).
 REFERENCE = {
@@ -129,10 +131,9 @@ INVALID = [
     ({"elitism": "yes"}, "elitism"),
     ({"weights": 1}, "weights"),
     ({"actor_hidden": 16}, "actor_hidden"),
-    # environments and backends
-    ({"env": "nope"}, "env"),
+    # backends (environments: make_trainer, below)
     ({"backend": "cuda"}, "backend"),
-    ({"env": "swimmer", "backend": "mjx"}, "backend"),
+    ({"physics": "gpu"}, "physics"),
 ]
 
 
@@ -192,18 +193,54 @@ def test_from_dict_round_trip():
 
 
 def test_unknown_env_lists_the_valid_names():
+    """The environment is checked where environments are made: make_trainer, before compiling."""
     with pytest.raises(ValueError) as info:
-        Config(env="hoper")
+        make_trainer(Config(env="hoper"))
     message = str(info.value)
     assert "hoper" in message
     for name in ("toy", "toy_terminating", "toy_nan", "ant", "hopper", "halfcheetah", "walker2d"):
         assert name in message
 
 
+@pytest.mark.parametrize(
+    "overrides, field",
+    [({"env": "nope"}, "env"), ({"env": "swimmer"}, "backend"), ({"physics": "warp"}, "physics")],
+)
+def test_bad_environments_are_refused_by_make_trainer(overrides, field):
+    config = Config(**{"env": "toy", **overrides})  # builds: Config imports no Brax
+    with pytest.raises(ValueError, match=field):
+        make_trainer(config)
+
+
 def test_swimmer_is_generalized_only():
     with pytest.raises(ValueError, match="swimmer"):
-        Config(env="swimmer")  # backend=mjx by default
+        make_trainer(Config(env="swimmer"))  # backend=mjx by default
     assert Config(env="swimmer", backend="generalized").backend == "generalized"
+
+
+def test_building_a_config_imports_no_brax():
+    code = (
+        "import sys; from cemrl_jax import Config; "
+        "c = Config(algo='erl', env='hopper'); c.episodes_per_generation; c.twin_critic; "
+        "assert 'brax' not in sys.modules, 'brax imported'; "
+        "assert 'mujoco' not in sys.modules, 'mujoco imported'"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+
+
+def test_the_algorithms_spec_sets_its_defaults_from_python():
+    """Config(algo="erl") gets ERL's DDPG settings; what the caller passes wins."""
+    from cemrl_jax.algos.erl import DEFAULTS
+
+    erl = Config(algo="erl", env="toy")
+    for name, value in DEFAULTS.items():
+        assert getattr(erl, name) == value, name
+    assert erl.actor_hidden != Config(env="toy").actor_hidden  # not CEM-RL's 400-300
+    mine = Config(algo="erl", env="toy", actor_lr=1e-2)
+    assert mine.actor_lr == 1e-2 and mine.critic_lr == DEFAULTS["critic_lr"]
+    assert Config.from_dict(erl.to_dict()) == erl  # saved configs hold the resolved values
+    assert Config.from_dict({"algo": "erl", "env": "toy", "actor_lr": None}) == erl
 
 
 def test_config_is_frozen():

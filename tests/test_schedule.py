@@ -17,10 +17,10 @@ from conftest import tiny_config
 
 from cemrl_jax import cem as cem_lib
 from cemrl_jax import replay
+from cemrl_jax.algos.gradient_schedule import gradient_phase
 from cemrl_jax.networks import make_actor, make_critic
 from cemrl_jax.replay import Transition
 from cemrl_jax.td3 import make_td3
-from cemrl_jax.train import gradient_phase
 
 
 def sequential_phase(td3, config, key, learners, critic, buffer, actor_steps, final_critic=None):

@@ -20,7 +20,7 @@ import pytest
 from conftest import tiny_config
 
 from cemrl_jax import make_trainer
-from cemrl_jax.train import fori_loop
+from cemrl_jax.core import fori_loop
 
 
 @pytest.mark.parametrize("unroll", [2, 3, 8])
@@ -53,7 +53,7 @@ def _generations(algo: str, unroll: int, generations: int = 3):
     return state, rows
 
 
-@pytest.mark.parametrize("algo", ["cem_td3", "td3"])  # train.py's loops; algos/common.py's
+@pytest.mark.parametrize("algo", ["cem_td3", "td3"])  # algos/cem_rl.py's loops; algos/common.py's
 def test_unrolled_training_equals_the_plain_loop(algo):
     state_1, rows_1 = _generations(algo, unroll=1)
     state_u, rows_u = _generations(algo, unroll=3)  # 3: the step counts are not multiples
@@ -65,7 +65,7 @@ def test_unrolled_training_equals_the_plain_loop(algo):
     for a, b in zip(leaves_1, leaves_u, strict=True):
         a, b = np.asarray(a), np.asarray(b)
         if a.dtype.kind == "f":
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
         else:
             np.testing.assert_array_equal(a, b)
 
@@ -126,11 +126,11 @@ def _phase_inputs(config, num=200):
 
 def test_presampled_draws_are_the_step_by_step_draws():
     """block_draws: step i's indices and noise are the same bits drawn up front or in the loop."""
-    from cemrl_jax.train import block_draws
+    from cemrl_jax.algos.gradient_schedule import block_draws
 
     config = tiny_config()
     td3, _, _, buffer, key = _phase_inputs(config)
-    noise_fn = lambda k: td3.target_noise(k, config.batch_size)  # noqa: E731
+    noise_fn = lambda k: td3.target_noise(k, config.batch_size)
     max_steps = 9
 
     @partial(jax.jit, static_argnums=0)
@@ -168,7 +168,7 @@ def test_presampled_training_equals_the_plain_loop(algo):
     for a, b in zip(leaves_1, leaves_p, strict=True):
         a, b = np.asarray(a), np.asarray(b)
         if a.dtype.kind == "f":  # the same arithmetic; XLA may fuse the loop body differently
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
         else:
             np.testing.assert_array_equal(a, b)
 

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from conftest import tiny_config
 
-from cemrl_jax import guards, make_train
+from cemrl_jax import guards, make_train, make_trainer
 from cemrl_jax.config import Config
-from cemrl_jax.envs import make_env, physics_overflow, play_worlds, with_warp_worlds
-from cemrl_jax.rollout import rollout_batch
+from cemrl_jax.envs import make_env, play_worlds, with_warp_worlds
+from cemrl_jax.rollout import physics_overflow, rollout_batch
 
 pytestmark = pytest.mark.slow
 
@@ -106,10 +106,11 @@ def test_cem_td3_trains_with_warp_physics():
 
 
 def test_physics_is_validated_before_anything_is_built():
+    # Where environments are made (make_trainer), before anything compiles
     with pytest.raises(ValueError, match="physics='warp' steps MuJoCo models on backend=mjx"):
-        Config(env="toy", physics="warp")
+        make_trainer(Config(env="toy", physics="warp"))
     with pytest.raises(ValueError, match="physics='warp' steps MuJoCo models on backend=mjx"):
-        Config(env="swimmer", backend="generalized", physics="warp")
+        make_trainer(Config(env="swimmer", backend="generalized", physics="warp"))
     with pytest.raises(ValueError, match="physics='bogus' is unknown"):
         Config(env="hopper", physics="bogus")
     with pytest.raises(ValueError, match="warp_worlds=-1 must be >= 0"):

@@ -1,4 +1,4 @@
-"""Pieces the baselines share: noisy episodes in one vmapped batch, and TD3's delayed iterations.
+"""TD3's delayed iterations with a target actor, shared by the td3/multi_td3 and erl baselines.
 
 Everything acts on one seed; the baselines' `step` functions vmap over actors where the schedule
 allows it, and `make_train` / the caller vmap over seeds.
@@ -6,105 +6,18 @@ allows it, and `make_train` / the caller vmap over seeds.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import optax
-from brax.envs.base import Env
-from flax import struct
 
 from cemrl_jax import replay
 from cemrl_jax.config import Config
-from cemrl_jax.envs import env_from_config, observation_size
-from cemrl_jax.memory import check_fits
-from cemrl_jax.networks import Actor, Critic, make_actor, make_critic
-from cemrl_jax.rollout import Episode, rollout_batch
-from cemrl_jax.td3 import TD3, ActorState, CriticState, make_td3
-from cemrl_jax.train import fori_loop
+from cemrl_jax.core import fori_loop, take
+from cemrl_jax.td3 import TD3, ActorState, CriticState
 
 Params = Any
-
-
-class Setup(NamedTuple):
-    """What a baseline's trainer is built from."""
-
-    env: Env
-    obs_size: int
-    action_size: int
-    actor: Actor
-    critic: Critic
-    td3: TD3  # DDPG losses where config.twin_critic is False (erl)
-
-
-def setup(config: Config) -> Setup:
-    """The environment, networks and TD3 steps of a run; the memory check runs first."""
-    env = env_from_config(config)
-    obs_size, action_size = observation_size(env), env.action_size
-    check_fits(config, obs_size, action_size)
-    actor, critic = make_actor(config, action_size), make_critic(config)
-    return Setup(env, obs_size, action_size, actor, critic, make_td3(config, actor, critic))
-
-
-@struct.dataclass
-class _Behaviour:
-    actor: Params  # the actor's parameters
-    random: jax.Array  # [] bool: uniformly random actions instead of the actor's
-
-
-def play(
-    key: jax.Array,
-    env: Env,
-    actor: Actor,
-    episode_length: int,
-    params: Params,
-    noise: jax.Array,
-    random: jax.Array | None = None,
-    active: jax.Array | None = None,
-) -> Episode:
-    """B episodes in one batch (`rollout_batch`); each action is clip(pi(s) + noise_t, -max, max).
-
-    Args:
-      params: every leaf [B, ...], one actor per episode.
-      noise: [B, episode_length, action_size] additive action noise (zeros: deterministic).
-      random: [B] bool: play uniformly random actions in [-max, max] instead (start steps);
-        None: never.
-      active: [B] bool: episodes to play; the others are empty (see `rollout_batch`).
-    Returns:
-      `Episode`, every leaf [B, ...]; the actions stored are the ones played.
-    """
-    max_action = actor.max_action
-    num = noise.shape[0]
-    key_reset, key_uniform = jax.random.split(key)
-    if random is None:
-        random = jnp.zeros((num,), bool)
-        uniform = jnp.zeros_like(noise)
-    else:
-        uniform = jax.random.uniform(
-            key_uniform, noise.shape, minval=-max_action, maxval=max_action
-        )  # [B, T, action_size]
-
-    def policy(behaviour: _Behaviour, obs, inputs_t):
-        noise_t, uniform_t = inputs_t
-        action = jnp.clip(actor.apply(behaviour.actor, obs) + noise_t, -max_action, max_action)
-        return jnp.where(behaviour.random, uniform_t, action)
-
-    behaviour = _Behaviour(actor=params, random=random)  # every leaf [B, ...]
-    keys = jax.random.split(key_reset, num)
-    return rollout_batch(keys, env, policy, behaviour, episode_length, (noise, uniform), active)
-
-
-def broadcast(tree: Params, num: int) -> Params:
-    """`num` copies of one pytree along a new leading axis."""
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (num, *x.shape)), tree)
-
-
-def concat(*trees: Params) -> Params:
-    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
-
-
-def take(tree: Params, index) -> Params:
-    return jax.tree.map(lambda x: x[index], tree)
 
 
 def td3_iterations(

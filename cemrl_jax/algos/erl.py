@@ -27,8 +27,8 @@ core/mod_neuro_evo.py at the NeurIPS'18 code; the paper's Table of hyper-paramet
   we read has 0.05 (unsure which produced the published curves).
 Their DDPG differs from CEM-RL's defaults: actor 128-128 tanh with LayerNorm, actor lr 5e-5,
 critic lr 5e-4, tau 1e-3, batch 128, critic gradient norm clipped at 10, and an ELU critic that
-embeds state and action separately. `REFERENCE_OVERRIDES` sets the ones our shared fields can
-express (`Config(algo="erl", **REFERENCE_OVERRIDES)`); the ELU critic and the gradient clipping
+embeds state and action separately. `DEFAULTS`, the spec's defaults, sets the ones our shared
+fields can express (`Config(algo="erl")` gets them); the ELU critic and the gradient clipping
 are not reproduced (the CEM-RL leaky-ReLU critic and no clipping are used).
 
 Their sync condition is `num_games % synch_period == 0` with 11 games a generation (10 + the
@@ -58,16 +58,17 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from cemrl_jax import guards, replay
-from cemrl_jax.algos import common, ga
+from cemrl_jax import core, guards, replay
+from cemrl_jax.algos import AlgoSpec, common, ga, register
 from cemrl_jax.config import Config
+from cemrl_jax.core import Trainer
 from cemrl_jax.td3 import ActorState, CriticState
-from cemrl_jax.train import Trainer
 
 Params = Any
 
-# ERL's DDPG settings that Config can express (run_erl.py Parameters, core/ddpg.py).
-REFERENCE_OVERRIDES: dict[str, Any] = {
+# ERL's DDPG settings that Config can express (run_erl.py Parameters, core/ddpg.py): the spec's
+# defaults, so `Config(algo="erl")` and `algo=erl` on the command line both get them.
+DEFAULTS: dict[str, Any] = {
     "actor_hidden": (128, 128),
     "layer_norm": True,
     "actor_lr": 5e-5,
@@ -147,7 +148,7 @@ def scale_output_layer(params: Params, num_hidden: int, factor: float = 0.1) -> 
 
 def make_trainer(config: Config) -> Trainer:
     """Pure `init(key)` and `step(state)` (one generation) of ERL, for one seed."""
-    env, obs_size, action_size, actor, critic_net, td3 = common.setup(config)  # DDPG losses
+    env, obs_size, action_size, actor, critic_net, td3 = core.setup(config)  # DDPG losses
     pop_size, num_evals = config.pop_size, config.erl_num_evals
     num_eval, length = config.num_eval_episodes, config.episode_length
     num_pop_episodes = pop_size * num_evals
@@ -160,7 +161,7 @@ def make_trainer(config: Config) -> Trainer:
         zero = jnp.zeros((), jnp.int32)
         return ERLState(
             pop=pop,
-            champion=common.take(pop, 0),
+            champion=core.take(pop, 0),
             learner=td3.init_actor(learner),
             target_actor=learner,
             critic=td3.init_critic(critic_net.init(key_critic, dummy_obs, dummy_action)),
@@ -176,18 +177,18 @@ def make_trainer(config: Config) -> Trainer:
         """Population (individual-major), learner and champion episodes in one batch."""
         key_ou, key_play = jax.random.split(key)
         ou = ou_noise(key_ou, state.ou_state, length)  # [T, action_size]
-        params = common.concat(
+        params = core.concat(
             jax.tree.map(lambda x: jnp.repeat(x, num_evals, 0), state.pop),
-            common.broadcast(state.learner.params, 1),
-            common.broadcast(state.champion, num_eval),
+            core.broadcast(state.learner.params, 1),
+            core.broadcast(state.champion, num_eval),
         )
         noise = jnp.zeros((num_pop_episodes + 1 + num_eval, length, action_size))
         noise = noise.at[num_pop_episodes].set(OU_SCALE * ou)
-        episodes = common.play(key_play, env, actor, length, params, noise)
-        stored = common.take(episodes, slice(0, num_pop_episodes + 1))  # population, learner
+        episodes = core.play(key_play, env, actor, length, params, noise)
+        stored = core.take(episodes, slice(0, num_pop_episodes + 1))  # population, learner
         learner_length = stored.length[-1]
         ou_state = jnp.where(learner_length > 0, ou[jnp.maximum(learner_length - 1, 0)], ou[0])
-        return stored, common.take(episodes, slice(num_pop_episodes + 1, None)), ou_state
+        return stored, core.take(episodes, slice(num_pop_episodes + 1, None)), ou_state
 
     def learn(key, state: ERLState, buffer, num_steps):
         """`num_steps` DDPG iterations (policy delay 1) of the learner on the shared buffer."""
@@ -223,7 +224,7 @@ def make_trainer(config: Config) -> Trainer:
         )
         new_state = ERLState(
             pop=pop,
-            champion=common.take(state.pop, jnp.argmax(fitness)),
+            champion=core.take(state.pop, jnp.argmax(fitness)),
             learner=learner,
             target_actor=target_actor,
             critic=critic,
@@ -235,11 +236,7 @@ def make_trainer(config: Config) -> Trainer:
             generation=generation,
         )
         metrics = {
-            "generation": generation,
-            "env_steps": new_state.total_steps,
-            "eval_env_steps": state.total_steps,
-            "eval_return": evaluation.episode_return.mean(),
-            "eval_return_std": evaluation.episode_return.std(),
+            **core.metrics_header(new_state, state.total_steps, evaluation.episode_return),
             "fitness_mean": fitness.mean(),
             "fitness_max": fitness.max(),
             "learner_return": stored.episode_return[-1],
@@ -266,3 +263,27 @@ def make_trainer(config: Config) -> Trainer:
         return new_state, metrics
 
     return Trainer(init=init, step=step, env=env, actor=actor, obs_size=obs_size)
+
+
+def _check(config: Config) -> None:
+    if max(1, int(config.erl_elite_fraction * config.pop_size)) >= config.pop_size:
+        raise ValueError(
+            f"erl_elite_fraction={config.erl_elite_fraction} leaves no offspring in "
+            f"pop_size={config.pop_size}"
+        )
+
+
+register(
+    AlgoSpec(
+        name="erl",
+        summary="ERL (Khadka & Tumer 2018): a genetic population and one DDPG learner",
+        make_trainer=make_trainer,
+        policy=lambda state: state.policy_params,
+        episodes_per_generation=lambda c: c.pop_size * c.erl_num_evals + 1,
+        play_rows=lambda c: c.pop_size * c.erl_num_evals + 1 + c.num_eval_episodes,
+        uses_critic=lambda c: True,
+        twin_critic=False,
+        defaults=DEFAULTS,
+        check=_check,
+    )
+)

@@ -19,6 +19,10 @@ reset w <- N(0, 1) (prob reset_prob) or a normal mutation w += N(0, (std w)^2); 
 is clipped to +-1e6. Multiplicative hits commute, so only the last reset of a weight matters.
 
 The epoch (selection and reproduction) is in `plan_epoch`; see its docstring.
+
+Over 400 lines on purpose: each operator's sampling step stands next to the apply step that
+consumes its draws, and the epoch plan next to both, so that one file can be read against the
+reference's `SSNE` from top to bottom.
 """
 
 from __future__ import annotations

@@ -45,11 +45,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from cemrl_jax import guards, replay
-from cemrl_jax.algos import common
+from cemrl_jax import core, guards, replay
+from cemrl_jax.algos import AlgoSpec, common, register
 from cemrl_jax.config import Config
+from cemrl_jax.core import Trainer
 from cemrl_jax.td3 import ActorState, CriticState
-from cemrl_jax.train import Trainer
 
 Params = Any
 
@@ -75,7 +75,7 @@ def num_actors(config: Config) -> int:
 
 def make_trainer(config: Config) -> Trainer:
     """Pure `init(key)` and `step(state)` (one round) of TD3 / multi-actor TD3, for one seed."""
-    env, obs_size, action_size, actor, critic_net, td3 = common.setup(config)
+    env, obs_size, action_size, actor, critic_net, td3 = core.setup(config)
     num, num_eval, length = num_actors(config), config.num_eval_episodes, config.episode_length
 
     def init(key: jax.Array) -> MultiTD3State:
@@ -88,7 +88,7 @@ def make_trainer(config: Config) -> Trainer:
             target_actors=params,
             critic=td3.init_critic(critic_net.init(key_critic, dummy_obs, dummy_action)),
             replay=replay.init(config.buffer_size, obs_size, action_size),
-            policy_params=common.take(params, 0),
+            policy_params=core.take(params, 0),
             eval_returns=jnp.zeros((num, num_eval)),
             eval_steps=zero,
             next_eval=zero,
@@ -103,7 +103,7 @@ def make_trainer(config: Config) -> Trainer:
         The evaluation episodes are played only if `evaluate` ([] bool); else they are empty.
         """
         key_noise, key_play = jax.random.split(key)
-        batch_params = common.concat(
+        batch_params = core.concat(
             params, jax.tree.map(lambda x: jnp.repeat(x, num_eval, 0), params)
         )
         noise = config.action_noise_std * jax.random.normal(key_noise, (num, length, action_size))
@@ -112,8 +112,8 @@ def make_trainer(config: Config) -> Trainer:
             [jnp.broadcast_to(random_phase, (num,)), jnp.zeros((num * num_eval,), bool)]
         )
         active = jnp.concatenate([jnp.ones((num,), bool), jnp.full((num * num_eval,), evaluate)])
-        episodes = common.play(key_play, env, actor, length, batch_params, noise, random, active)
-        return common.take(episodes, slice(0, num)), common.take(episodes, slice(num, None))
+        episodes = core.play(key_play, env, actor, length, batch_params, noise, random, active)
+        return core.take(episodes, slice(0, num)), core.take(episodes, slice(num, None))
 
     def step(state: MultiTD3State) -> tuple[MultiTD3State, dict[str, jax.Array]]:
         key, key_play, key_train = jax.random.split(state.key, 3)
@@ -138,7 +138,7 @@ def make_trainer(config: Config) -> Trainer:
         played = evaluation.episode_return.reshape(num, num_eval)  # [num_actors, num_eval]
         returns = jnp.where(evaluate, played, state.eval_returns)
         # The actor deployed is the one that was evaluated (as it was at the start of this round).
-        best_params = common.take(state.actors.params, jnp.argmax(played.mean(axis=1)))
+        best_params = core.take(state.actors.params, jnp.argmax(played.mean(axis=1)))
         next_eval = state.total_steps + config.eval_every  # ">= 5000 steps since the last"
         new_state = MultiTD3State(
             actors=actors,
@@ -156,12 +156,8 @@ def make_trainer(config: Config) -> Trainer:
             generation=state.generation + 1,
         )
         metrics = {
-            "generation": new_state.generation,
-            "env_steps": new_state.total_steps,
-            "eval_env_steps": new_state.eval_steps,
+            **core.metrics_header(new_state, new_state.eval_steps, returns),
             "evaluated": evaluate,
-            "eval_return": returns.mean(),
-            "eval_return_std": returns.std(),
             "eval_return_best": returns.mean(axis=1).max(),
             "explore_return": explore.episode_return.mean(),
             "random_phase": random_phase,
@@ -185,3 +181,29 @@ def make_trainer(config: Config) -> Trainer:
         return new_state, metrics
 
     return Trainer(init=init, step=step, env=env, actor=actor, obs_size=obs_size)
+
+
+def _check(config: Config) -> None:
+    if config.algo == "multi_td3" and config.num_learners < 1:
+        raise ValueError(
+            f"num_learners={config.num_learners} (the number of actors) must be >= 1 for "
+            "algo=multi_td3"
+        )
+
+
+for _name, _summary in (
+    ("td3", "TD3 (Fujimoto et al. 2018) as the CEM-RL authors ran it"),
+    ("multi_td3", "num_learners TD3 actors sharing one twin critic, no CEM (the paper's ablation)"),
+):
+    register(
+        AlgoSpec(
+            name=_name,
+            summary=_summary,
+            make_trainer=make_trainer,
+            policy=lambda state: state.policy_params,
+            episodes_per_generation=num_actors,
+            play_rows=lambda c: num_actors(c) * (1 + c.num_eval_episodes),
+            uses_critic=lambda c: True,
+            check=_check,
+        )
+    )

@@ -1,10 +1,4 @@
 # @package _global_
-# ERL (Khadka & Tumer, NeurIPS 2018) with its published defaults (cemrl_jax/algos/erl.py), and
-# its DDPG learner's own settings (erl.REFERENCE_OVERRIDES).
+# ERL (Khadka & Tumer, NeurIPS 2018) with its published defaults, including its DDPG learner's
+# own networks and rates: the algorithm's spec sets them (cemrl_jax/algos/erl.py, DEFAULTS).
 algo: erl
-actor_hidden: [128, 128]
-layer_norm: true
-actor_lr: 5.0e-5
-critic_lr: 5.0e-4
-tau: 1.0e-3
-batch_size: 128

@@ -1,0 +1,325 @@
+"""The CEM-RL family (Pourchot & Sigaud, ICLR 2019, Algorithm 1): one jitted generation step.
+
+`algo=cem_td3` (the paper's CEM-RL), `algo=cem_ddpg` (one critic, no target noise) and `algo=cem`
+(no learners, no critic).
+
+One generation, all on device, no host round-trip:
+  1. ask     sample the population from N(mean, diag(var)), mirrored pairs (cem.ask);
+  2. learn   if counted steps > start_steps: with actor_steps = the previous generation's counted
+             steps, critic block i (actor_steps // num_learners critic steps, target actions from
+             learner i as sampled) runs for i = 0..L-1 in turn, keeping a critic snapshot after
+             each; then all L actor blocks (actor_steps steps each, fresh Adam, loss -Q1) run at
+             once, vmapped, learner i against snapshot i (cemrl_jax.algos.gradient_schedule);
+  3. play    every individual plays one deterministic episode (its return is its fitness) in one
+             vmapped batch together with `num_eval_episodes` episodes of the mean actor;
+  4. store   the population's valid transitions enter the replay buffer; they count as steps;
+  5. tell    the top num_elites by fitness give the new mean and variance (cem.tell).
+
+The evaluated mean actor is the one that generated this population, i.e. the mean formed at
+`total_steps` counted steps before this generation; metrics log it against those steps
+(`eval_env_steps`). Evaluation steps are neither counted nor stored, as in the reference.
+
+Variants (off by default): `importance_mixing` refills the CEM-only slots by the paper's
+Algorithm 2 (cemrl_jax.importance_mixing); reused individuals keep their fitness and are neither
+simulated, counted nor stored (`metrics["num_reused"]`). `action_noise` adds one episode per
+learner with Gaussian action noise to the play batch; it is stored first and counted, and its
+return is logged (`noisy_return`) but is no fitness.
+
+`make_trainer(config)` returns pure `init(key)` and `step(state)` (`cemrl_jax.core.Trainer`).
+Library code never calls `jax.jit`: the caller chooses the jit boundary.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cemrl_jax import cem as cem_lib
+from cemrl_jax import core, guards, replay
+from cemrl_jax import importance_mixing as mixing_lib
+from cemrl_jax.algos import AlgoSpec, register
+from cemrl_jax.algos.gradient_schedule import gradient_phase
+from cemrl_jax.config import VARIANTS, Config
+from cemrl_jax.core import Metrics, Trainer, broadcast, concat, take
+from cemrl_jax.networks import Actor
+from cemrl_jax.rollout import Episode
+from cemrl_jax.td3 import CriticState
+
+if TYPE_CHECKING:
+    from brax.envs.base import Env
+
+Params = Any
+
+
+@struct.dataclass
+class TrainState:
+    cem: cem_lib.CEMState
+    critic: CriticState | None  # None for algo=cem
+    replay: replay.ReplayState | None  # None for algo=cem
+    key: jax.Array
+    total_steps: jax.Array  # [] int32 counted env steps so far
+    actor_steps: jax.Array  # [] int32 counted env steps of the previous generation
+    generation: jax.Array  # [] int32 generations completed
+    mixing: mixing_lib.MixingState | None = None  # importance_mixing's archive, else None
+
+
+def fitness_metrics(config: Config, fitness: jax.Array, num_learners: int) -> Metrics:
+    """Population columns of the reference log (fitness [pop_size])."""
+    top_half = jnp.sort(fitness)[::-1][: config.pop_size // 2]
+    metrics = {
+        "fitness_mean": fitness.mean(),
+        "fitness_max": fitness.max(),
+        "fitness_top_half": top_half.mean(),
+    }
+    if num_learners > 0:
+        metrics["fitness_learners"] = fitness[:num_learners].mean()
+    if num_learners < config.pop_size:
+        metrics["fitness_cem"] = fitness[num_learners:].mean()
+    return metrics
+
+
+def play(
+    config: Config, env: Env, actor: Actor, key, pop_params: Params, mean_params: Params
+) -> tuple[Episode, Episode]:
+    """The population's episodes and the mean actor's evaluation episodes, in one vmapped batch.
+
+    Returns (population episodes, evaluation episodes), every leaf [pop_size | num_eval, ...].
+    """
+    pop_size, num_eval = config.pop_size, config.num_eval_episodes
+    batch_params = concat(pop_params, broadcast(mean_params, num_eval))
+    episodes = core.play(key, env, actor, config.episode_length, batch_params)
+    # every leaf [pop_size + num_eval, episode_length, ...]
+    return take(episodes, slice(0, pop_size)), take(episodes, slice(pop_size, None))
+
+
+def play_noisy(
+    config: Config,
+    env: Env,
+    actor: Actor,
+    key,
+    pop_params: Params,
+    mean_params: Params,
+    learner_params: Params,
+) -> tuple[Episode, Episode, Episode]:
+    """`play` plus one episode per learner with Gaussian action noise, in the same batch.
+
+    Returns (population, evaluation, noisy) episodes; every leaf [pop_size | num_eval | L, ...].
+    The noisy actions, clip(pi(s) + N(0, action_noise_std^2)), are the ones played and stored.
+    """
+    pop_size, num_eval, length = config.pop_size, config.num_eval_episodes, config.episode_length
+    num_noisy = jax.tree.leaves(learner_params)[0].shape[0]
+    batch_params = concat(pop_params, broadcast(mean_params, num_eval), learner_params)
+    num = pop_size + num_eval + num_noisy
+    std = jnp.zeros((num,)).at[pop_size + num_eval :].set(config.action_noise_std)
+    key_play, key_noise = jax.random.split(key)
+    noise = std[:, None, None] * jax.random.normal(key_noise, (num, length, env.action_size))
+    episodes = core.play(key_play, env, actor, length, batch_params, noise)
+    return (
+        take(episodes, slice(0, pop_size)),
+        take(episodes, slice(pop_size, pop_size + num_eval)),
+        take(episodes, slice(pop_size + num_eval, None)),
+    )
+
+
+def mix_population(
+    config: Config, key, state: TrainState, pop_params: Params, num_learners: int
+) -> tuple[Params, jax.Array, jax.Array]:
+    """Importance mixing of the CEM-only slots [num_learners:] (cemrl_jax.importance_mixing).
+
+    Returns the population, `reused` [pop_size] bool (not to be simulated) and the fitness the
+    reused individuals keep [pop_size]. The mixed slots are independent draws of the current
+    distribution (not mirrored). With elitism, the elite keeps the last slot and is simulated, as
+    without mixing.
+    """
+    mixed = mixing_lib.mix(key, state.mixing, state.cem.mean, state.cem.var)
+    pop_params = jax.tree.map(lambda p, m: p.at[num_learners:].set(m), pop_params, mixed.samples)
+    no_learner = jnp.zeros((num_learners,), bool)
+    reused = jnp.concatenate([no_learner, mixed.reused])
+    old_fitness = jnp.concatenate([jnp.zeros((num_learners,)), mixed.fitness])
+    if config.elitism:
+        pop_params = jax.tree.map(lambda p, e: p.at[-1].set(e), pop_params, state.cem.elite)
+        reused = reused.at[-1].set(False)
+    return pop_params, reused, old_fitness
+
+
+def make_trainer(config: Config) -> Trainer:
+    """CEM-TD3 (the paper's CEM-RL), CEM-DDPG and plain CEM, as one generation step."""
+    env, obs_size, action_size, actor, critic_net, td3 = core.setup(config)
+    cem = cem_lib.make_cem(config)
+    uses_critic = config.uses_critic
+    num_learners = config.num_learners if uses_critic else 0
+    mixing, action_noise = config.importance_mixing, config.action_noise
+    num_cem_only = config.pop_size - num_learners
+
+    def init(key: jax.Array) -> TrainState:
+        key, key_actor, key_critic = jax.random.split(key, 3)
+        dummy_obs, dummy_action = jnp.zeros((obs_size,)), jnp.zeros((action_size,))
+        mean_params = actor.init(key_actor, dummy_obs)
+        critic, buffer = None, None
+        if uses_critic:
+            critic = td3.init_critic(critic_net.init(key_critic, dummy_obs, dummy_action))
+            buffer = replay.init(config.buffer_size, obs_size, action_size)
+        zero = jnp.zeros((), jnp.int32)
+        cem_state = cem.init(mean_params)
+        return TrainState(
+            cem=cem_state,
+            critic=critic,
+            replay=buffer,
+            key=key,
+            total_steps=zero,
+            actor_steps=zero,
+            generation=zero,
+            mixing=(
+                mixing_lib.init(cem_state.mean, cem_state.var, num_cem_only) if mixing else None
+            ),
+        )
+
+    def step(state: TrainState) -> tuple[TrainState, Metrics]:
+        # key_mix: its own stream (not derived from key_ask, which cem.ask splits: fold_in(k, i)
+        # can equal split(k, n)[i]).
+        key, key_ask, key_grad, key_play, key_mix = jax.random.split(state.key, 5)
+        pop_params = cem.ask(key_ask, state.cem)  # every leaf [pop_size, ...]
+        critic, buffer, metrics = state.critic, state.replay, {}
+        if mixing:
+            pop_params, reused, old_fitness = mix_population(
+                config, key_mix, state, pop_params, num_learners
+            )
+
+        if uses_critic:
+            learning = state.total_steps > config.start_steps
+            actor_steps = jnp.where(learning, state.actor_steps, 0)  # 0 steps = phase skipped
+            learners = take(pop_params, slice(0, num_learners))
+            trained, critic, metrics = gradient_phase(
+                td3, config, key_grad, learners, critic, buffer, actor_steps
+            )
+            pop_params = jax.tree.map(lambda p, t: p.at[:num_learners].set(t), pop_params, trained)
+
+        if action_noise:
+            pop_episodes, eval_episodes, noisy_episodes = play_noisy(
+                config, env, actor, key_play, pop_params, state.cem.mean, trained
+            )
+        else:
+            pop_episodes, eval_episodes = play(
+                config, env, actor, key_play, pop_params, state.cem.mean
+            )
+        fitness = pop_episodes.episode_return  # [pop_size]
+        counted = pop_episodes.length.sum()
+        stored, store_mask = pop_episodes.transitions, pop_episodes.mask
+        if mixing:  # reused individuals keep their fitness and are neither counted nor stored
+            fitness = jnp.where(reused, old_fitness, fitness)
+            counted = jnp.where(reused, 0, pop_episodes.length).sum()
+            store_mask = store_mask & ~reused[:, None]
+        if action_noise:  # stored first and counted, as the reference's n_noisy episodes
+            counted = counted + noisy_episodes.length.sum()
+            stored = jax.tree.map(
+                lambda n, p: jnp.concatenate([n, p]), noisy_episodes.transitions, stored
+            )
+            store_mask = jnp.concatenate([noisy_episodes.mask, store_mask])
+        if uses_critic:
+            buffer = replay.add(buffer, stored, store_mask)
+        cem_state = cem.tell(state.cem, pop_params, fitness)
+        mixing_state = None
+        if mixing:  # this generation's CEM-only individuals, drawn from the mean/var it used
+            valid = jnp.arange(num_cem_only) != (num_cem_only - 1 if config.elitism else -1)
+            mixing_state = mixing_lib.MixingState(
+                samples=take(pop_params, slice(num_learners, None)),
+                fitness=fitness[num_learners:],
+                valid=valid,
+                mean=state.cem.mean,
+                var=state.cem.var,
+            )
+
+        new_state = TrainState(
+            cem=cem_state,
+            critic=critic,
+            replay=buffer,
+            key=key,
+            total_steps=state.total_steps + counted,
+            actor_steps=counted,
+            generation=state.generation + 1,
+            mixing=mixing_state,
+        )
+        if mixing:
+            metrics["num_reused"] = reused.sum()
+        if action_noise:
+            metrics["noisy_return"] = noisy_episodes.episode_return.mean()
+        metrics = {
+            **core.metrics_header(new_state, state.total_steps, eval_episodes.episode_return),
+            **fitness_metrics(config, fitness, num_learners),
+            **metrics,
+            "var_mean": cem_lib.tree_mean(cem_state.var),
+            "damp": cem_state.damp,
+        }
+        # One bit per quantity that holds a NaN/Inf (0 = all finite); see cemrl_jax.guards.
+        metrics["nonfinite"] = guards.nonfinite_mask(
+            {
+                "mean_params": cem_state.mean,
+                "variance": cem_state.var,
+                "population": pop_params,
+                "critic_params": None if critic is None else critic.params,
+                "target_critic_params": None if critic is None else critic.target_params,
+                "critic_loss": metrics.get("critic_loss"),
+                "actor_loss": metrics.get("actor_loss"),
+                "fitness": fitness,
+                "eval_return": eval_episodes.episode_return,
+                "transitions": guards.valid_only(stored, store_mask),  # what is stored
+                "physics_overflow": (
+                    pop_episodes.physics_overflow,
+                    eval_episodes.physics_overflow,
+                    noisy_episodes.physics_overflow if action_noise else None,
+                ),
+            }
+        )
+        return new_state, metrics
+
+    return Trainer(init=init, step=step, env=env, actor=actor, obs_size=obs_size)
+
+
+def _uses_critic(config: Config) -> bool:
+    return config.algo != "cem" and config.num_learners > 0
+
+
+def _episodes(config: Config) -> int:
+    return config.pop_size + (config.num_learners if config.action_noise else 0)
+
+
+def _play_rows(config: Config) -> int:
+    return _episodes(config) + config.num_eval_episodes
+
+
+def _check(config: Config) -> None:
+    if config.algo != "cem" and config.num_learners < 1:
+        raise ValueError(
+            f"num_learners={config.num_learners} must be >= 1 for algo={config.algo} "
+            "(use algo=cem for none)"
+        )
+    if config.importance_mixing and config.algo != "cem" and config.num_learners >= config.pop_size:
+        raise ValueError(
+            f"importance_mixing=True needs CEM-only individuals: num_learners="
+            f"{config.num_learners} must be < pop_size={config.pop_size}"
+        )
+
+
+def _policy(state: TrainState) -> Params:
+    return state.cem.mean
+
+
+_SHARED = dict(
+    make_trainer=make_trainer,
+    policy=_policy,
+    episodes_per_generation=_episodes,
+    play_rows=_play_rows,
+    uses_critic=_uses_critic,
+    check=_check,
+)
+for _name, _summary, _twin, _variants in (
+    ("cem_td3", "CEM-RL with TD3 learners (the paper's CEM-RL)", True, VARIANTS),
+    ("cem_ddpg", "CEM-RL with DDPG learners (one critic, no target noise)", False, VARIANTS),
+    ("cem", "plain CEM: no learners, no critic", True, ("importance_mixing",)),
+):
+    register(
+        AlgoSpec(name=_name, summary=_summary, twin_critic=_twin, variants=_variants, **_SHARED)
+    )

@@ -1,0 +1,232 @@
+"""The framework every algorithm is written against; it imports no algorithm.
+
+- `Trainer`: what an algorithm builds from a `Config`: pure `init(key)` and `step(state)` (one
+  generation, or one round of a baseline), with `total_steps` and `generation` in every state;
+- `fori_loop`: the gradient loops, unrolled `config.loop_unroll` steps per while iteration;
+- `setup` and `play`: an algorithm's environment, networks and TD3 steps, and its episodes of
+  a generation as one vmapped batch (deterministic, noisy or uniformly random, some inactive);
+- `metrics_header`: the columns every algorithm logs first, the same way;
+- `within_budget` / `step_within_budget` / `make_train`: the one budget rule (a seed runs while
+  its counted steps are below `total_steps`; the generation that crosses it completes; a seed
+  past it is frozen), used by `make_train` and by the runner's driver alike.
+
+Core pieces take a `Config` rather than explicit arguments: every algorithm reads a different
+subset of the same flat, validated settings, and passing the one frozen object keeps the
+signatures short and the jit-static values in one hashable place. The pure pieces below
+(`fori_loop`, `take`, `play`) take explicit arguments, as they do not need the rest.
+
+Brax is imported only where an environment is made (`setup`), so importing this module (and every
+algorithm built on it) does not import Brax.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cemrl_jax.config import Config
+from cemrl_jax.networks import Actor, Critic, make_actor, make_critic
+from cemrl_jax.rollout import Episode, rollout_batch
+from cemrl_jax.td3 import TD3, make_td3
+
+if TYPE_CHECKING:
+    from brax.envs.base import Env
+
+Params = Any
+Metrics = dict[str, jax.Array]
+
+
+class Trainer(NamedTuple):
+    init: Any  # (key) -> state, with `total_steps` and `generation` ([] int32) fields
+    step: Any  # (state) -> (state, Metrics): one whole generation (or round)
+    env: Env
+    actor: Actor
+    obs_size: int  # env's observation size (traced once here: Brax's property runs reset)
+
+
+# --- pytrees of parameters ---------------------------------------------------------------------
+
+
+def take(tree: Params, index) -> Params:
+    """`tree[index]` on every leaf."""
+    return jax.tree.map(lambda x: x[index], tree)
+
+
+def broadcast(tree: Params, num: int) -> Params:
+    """`num` copies of one pytree along a new leading axis."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (num, *x.shape)), tree)
+
+
+def concat(*trees: Params) -> Params:
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
+
+
+# --- gradient loops -----------------------------------------------------------------------------
+
+
+def fori_loop(num_steps, body, carry, unroll: int = 1):
+    """`lax.fori_loop(0, num_steps, body, carry)` with `unroll` steps per while iteration.
+
+    `num_steps` is traced (it is data-dependent). Each while iteration runs `unroll` steps and
+    keeps a step's result only where its index is < num_steps, so the result is exactly that of
+    the plain loop; fewer iterations mean fewer loop-condition round trips on the GPU.
+    """
+    if unroll == 1:
+        return jax.lax.fori_loop(0, num_steps, body, carry)
+
+    def chunk(c, carry):
+        for j in range(unroll):
+            i = c * unroll + j
+            keep = i < num_steps
+            new = body(i, carry)
+            carry = jax.tree.map(lambda a, b, keep=keep: jnp.where(keep, a, b), new, carry)
+        return carry
+
+    return jax.lax.fori_loop(0, (num_steps + unroll - 1) // unroll, chunk, carry)
+
+
+# --- environment, networks, episodes -----------------------------------------------------------
+
+
+class Setup(NamedTuple):
+    """What a trainer is built from."""
+
+    env: Env
+    obs_size: int
+    action_size: int
+    actor: Actor
+    critic: Critic
+    td3: TD3  # DDPG losses where the algorithm keeps one critic (cem_ddpg, erl)
+
+
+def setup(config: Config) -> Setup:
+    """The environment, networks and TD3 steps of a run; the memory check runs first."""
+    from cemrl_jax.envs import env_from_config, observation_size  # Brax, where envs are made
+    from cemrl_jax.memory import check_fits
+
+    env = env_from_config(config)
+    obs_size, action_size = observation_size(env), env.action_size  # no eager reset
+    check_fits(config, obs_size, action_size)  # fail before compiling, not with an OOM
+    actor, critic = make_actor(config, action_size), make_critic(config)
+    return Setup(env, obs_size, action_size, actor, critic, make_td3(config, actor, critic))
+
+
+@struct.dataclass
+class _Behaviour:
+    actor: Params  # the actor's parameters
+    random: jax.Array  # [] bool: uniformly random actions instead of the actor's
+
+
+def play(
+    key: jax.Array,
+    env: Env,
+    actor: Actor,
+    episode_length: int,
+    params: Params,
+    noise: jax.Array | None = None,
+    random: jax.Array | None = None,
+    active: jax.Array | None = None,
+) -> Episode:
+    """B episodes in one batch (`rollout_batch`); each action is clip(pi(s) + noise_t, -max, max).
+
+    Args:
+      params: every leaf [B, ...], one actor per episode.
+      noise: [B, episode_length, action_size] additive action noise; None: deterministic.
+      random: [B] bool: play uniformly random actions in [-max, max] instead (start steps);
+        None: never.
+      active: [B] bool: episodes to play; the others are empty (see `rollout_batch`).
+    Returns:
+      `Episode`, every leaf [B, ...]; the actions stored are the ones played.
+    """
+    max_action = actor.max_action
+    num = jax.tree.leaves(params)[0].shape[0]
+    key_reset, key_uniform = jax.random.split(key)
+    keys = jax.random.split(key_reset, num)
+    if noise is None and random is None:
+        return rollout_batch(keys, env, actor.apply, params, episode_length, active=active)
+    shape = (num, episode_length, actor.action_size)
+    noise = jnp.zeros(shape) if noise is None else noise
+    if random is None:
+        random, uniform = jnp.zeros((num,), bool), jnp.zeros(shape)
+    else:
+        uniform = jax.random.uniform(key_uniform, shape, minval=-max_action, maxval=max_action)
+
+    def policy(behaviour: _Behaviour, obs, inputs_t):
+        noise_t, uniform_t = inputs_t
+        action = jnp.clip(actor.apply(behaviour.actor, obs) + noise_t, -max_action, max_action)
+        return jnp.where(behaviour.random, uniform_t, action)
+
+    behaviour = _Behaviour(actor=params, random=random)  # every leaf [B, ...]
+    return rollout_batch(keys, env, policy, behaviour, episode_length, (noise, uniform), active)
+
+
+# --- metrics ------------------------------------------------------------------------------------
+
+
+def metrics_header(state, eval_env_steps: jax.Array, eval_returns: jax.Array) -> Metrics:
+    """The first columns of every algorithm's row, from the state after the generation.
+
+    eval_env_steps: [] counted steps at which the evaluated policy was formed;
+    eval_returns: [...] the returns of its evaluation episodes.
+    """
+    return {
+        "generation": state.generation,
+        "env_steps": state.total_steps,
+        "eval_env_steps": eval_env_steps,
+        "eval_return": eval_returns.mean(),
+        "eval_return_std": eval_returns.std(),
+    }
+
+
+# --- the budget ---------------------------------------------------------------------------------
+
+
+def within_budget(state, budget) -> jax.Array:
+    """[] bool: the seed has counted fewer than `budget` steps, so it plays another generation."""
+    return state.total_steps < budget
+
+
+def step_within_budget(step, state, budget) -> tuple[Any, Metrics, jax.Array]:
+    """One generation of a seed within the budget; a seed past it keeps its state (zero metrics).
+
+    Returns (state, metrics, active): `active` [] bool says the generation ran.
+    """
+    active = within_budget(state, budget)
+    shapes = jax.eval_shape(step, state)[1]
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    new_state, metrics = jax.lax.cond(active, step, lambda s: (s, zeros), state)
+    return new_state, metrics, active
+
+
+def make_train(config: Config, trainer: Trainer):
+    """`train(key) -> (final_state, metrics)`: `trainer` until `config.total_steps` counted steps.
+
+    `metrics` holds one row per generation, every leaf `[config.generation_bound]`; rows where
+    `metrics["valid"]` is false were never reached. Works under `jax.jit(jax.vmap(train))(keys)`.
+    """
+    num_rows = config.generation_bound
+
+    def train(key: jax.Array):
+        state = trainer.init(key)
+        row_shapes = jax.eval_shape(trainer.step, state)[1]
+        log = jax.tree.map(lambda s: jnp.zeros((num_rows, *s.shape), s.dtype), row_shapes)
+        log["valid"] = jnp.zeros((num_rows,), bool)
+
+        def running(carry):
+            state, _ = carry
+            return within_budget(state, config.total_steps) & (state.generation < num_rows)
+
+        def generation(carry):
+            state, log = carry
+            row = state.generation
+            state, metrics = trainer.step(state)
+            metrics = {**metrics, "valid": jnp.bool_(True)}
+            log = jax.tree.map(lambda column, x: column.at[row].set(x), log, metrics)
+            return state, log
+
+        return jax.lax.while_loop(running, generation, (state, log))
+
+    return train
