@@ -246,3 +246,26 @@ def test_the_algorithms_spec_sets_its_defaults_from_python():
 def test_config_is_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         Config(env="toy").pop_size = 4
+
+
+def test_the_command_line_gets_the_algorithms_defaults_too():
+    """Hydra's composed config leaves ERL's fields unset, so Config applies the spec's values."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from cemrl_jax.algos.erl import DEFAULTS
+    from experiments.run import CONF_DIR, _register_hydra, build
+
+    _register_hydra()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        for overrides, want in (
+            (["algo=erl", "env=toy"], DEFAULTS["actor_lr"]),
+            (["algo=erl", "env=toy", "actor_lr=0.01"], 0.01),
+            (["algo=cem_td3", "env=toy"], Config(env="toy").actor_lr),
+        ):
+            cfg = compose(config_name="config", overrides=overrides)
+            values = OmegaConf.to_container(cfg, resolve=False)
+            values.pop("hydra", None)
+            config, _, _ = build(values, [])
+            assert config.actor_lr == want, overrides
+    assert config.actor_hidden == Config(env="toy").actor_hidden

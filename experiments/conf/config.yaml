@@ -1,6 +1,7 @@
 # python -m experiments.run [key=value ...]
 # Every cemrl_jax.Config field is a key too (with Config's default: the authors' reference code),
-# added by experiments/run.py as the `cemrl_config` node; `--cfg job` prints them all.
+# added by experiments/run.py as the `cemrl_config` node; `--cfg job` prints them all. A field
+# that some algorithm sets (ERL's networks and rates) is null there: the chosen algorithm's default.
 defaults:
   - cemrl_config
   - env: ant
