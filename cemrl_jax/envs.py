@@ -83,9 +83,10 @@ class PointEnv(Env):
         return state.replace(obs=x, reward=reward, done=done, info={"t": t})
 
 
+TOY_RADIUS = 1.2  # toy_terminating ends an episode once the point is this far out
 TOY_ENVS = {
     "toy": functools.partial(PointEnv),
-    "toy_terminating": functools.partial(PointEnv, terminate_radius=1.2),
+    "toy_terminating": functools.partial(PointEnv, terminate_radius=TOY_RADIUS),
     "toy_nan": functools.partial(PointEnv, nan_after=5),
 }
 

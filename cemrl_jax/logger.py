@@ -69,7 +69,7 @@ class MetricsLogger:
         self.csv_path = self.run_dir / CSV_NAME
         history = list(history or [])
         self._rewrite_csv(history)
-        self._csv = open(self.csv_path, "a", newline="")  # noqa: SIM115 - closed in close()
+        self._csv = open(self.csv_path, "a", newline="")  # closed in close()
         self._writer = csv.writer(self._csv)
         self._tb = {}
         if tensorboard:

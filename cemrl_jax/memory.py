@@ -49,7 +49,7 @@ def device_bytes_limit(device: jax.Device | None = None) -> int | None:
     device = device or jax.devices()[0]
     try:
         stats = device.memory_stats() or {}
-    except Exception:  # noqa: BLE001 - some backends raise instead of returning None
+    except Exception:  # some backends raise instead of returning None
         stats = {}
     if "bytes_limit" in stats:
         return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))

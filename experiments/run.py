@@ -80,7 +80,7 @@ def _parse_overrides(argv: list[str]):
         if args.help or args.hydra_help or args.shell_completion:
             return None
         return OverridesParser.create().parse_overrides(args.overrides)
-    except (SystemExit, Exception):  # noqa: BLE001 - Hydra reports its own syntax errors
+    except (SystemExit, Exception):  # Hydra reports its own syntax errors
         return None
 
 

@@ -29,7 +29,7 @@ from hypothesis import HealthCheck, settings  # noqa: E402
 
 from cemrl_jax import Config, make_trainer  # noqa: E402
 from cemrl_jax.checkpoint import Checkpointer  # noqa: E402
-from cemrl_jax.envs import TOY_ENVS, PointEnv  # noqa: E402
+from cemrl_jax.envs import TOY_ENVS, TOY_RADIUS, PointEnv  # noqa: E402
 from cemrl_jax.replay import Transition  # noqa: E402
 
 settings.register_profile(
@@ -88,7 +88,7 @@ def make_config():
 
 EDGE_FIRST_STEP_X = 0.4  # an episode that starts with x[0] > this ends at its first step
 EDGE_MAX_STEPS = 6  # ... and none lasts longer (a true termination, done=1)
-EDGE_RADIUS = 1.2  # ... nor leaves this radius
+EDGE_RADIUS = TOY_RADIUS  # ... nor leaves this radius
 
 
 class EdgeEnv(PointEnv):

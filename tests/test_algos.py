@@ -184,7 +184,7 @@ def test_variants_build(algo):
     trainer = make_trainer(config)
     assert trainer.actor.activation == "relu" and trainer.actor.layer_norm
     state, metrics = jax.eval_shape(make_train(config), jax.random.key(1))
-    params = state.cem.mean if hasattr(state, "cem") else state.policy_params
+    params = config.spec.policy(state)
     paths = [str(path) for path, _ in jax.tree_util.tree_leaves_with_path(params)]
     assert any("LayerNorm" in p for p in paths)
     assert set(REQUIRED) <= set(metrics)

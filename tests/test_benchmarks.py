@@ -141,7 +141,7 @@ def test_throughput_compares_each_seed_count_with_its_own_floor(monkeypatch, cap
                      "--no-baseline", "--set", *_TINY_SET])
     out = capsys.readouterr().out
     assert sorted(env_batches) == [12, 24] and sorted(learner_seeds) == [1, 2]  # pop 10 + 2 evals
-    rows = [eval(line) for line in out.splitlines() if line.startswith("{'env'")]  # noqa: S307
+    rows = [eval(line) for line in out.splitlines() if line.startswith("{'env'")]
     e2e = {r["seeds"]: r for r in rows if "gen_s" in r}
     (phase,) = [r for r in rows if "rollouts_s" in r]
     assert set(e2e) == {1, 2} and phase["seeds"] == 2

@@ -10,7 +10,7 @@ from conftest import tiny_config
 from hypothesis import given
 from hypothesis import strategies as st
 
-from cemrl_jax.envs import PointEnv, make_env
+from cemrl_jax.envs import TOY_RADIUS, PointEnv, make_env
 from cemrl_jax.networks import make_actor
 from cemrl_jax.rollout import rollout, rollout_batch
 
@@ -107,7 +107,7 @@ def test_runaway_terminates_and_mask_stops_right_after(runaway_episodes):
         assert done[i, length - 1] == 1.0  # the terminating transition is stored, done=1
         assert np.all(done[i, : length - 1] == 0.0)  # nothing terminated before it
         next_obs = np.asarray(episodes.transitions.next_obs[i, length - 1])
-        assert np.linalg.norm(next_obs) > 1.2  # it really left the radius at that step
+        assert np.linalg.norm(next_obs) > TOY_RADIUS  # it really left the radius at that step
         np.testing.assert_allclose(episodes.episode_return[i], reward[i, :length].sum(), rtol=1e-6)
 
 
