@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +29,38 @@ import numpy as np
 
 FORMAT_VERSION = 1
 PyTree = Any
+
+
+class CheckpointMismatch(ValueError):
+    """The checkpoint is readable but its leaves differ from the state the config builds."""
+
+
+class CheckpointDamaged(ValueError):
+    """A file of the checkpoint cannot be read (truncated, emptied, missing); `path` names it."""
+
+    def __init__(self, generation: int, path: Path, reason: str):
+        self.generation, self.path, self.reason = generation, path, reason
+        super().__init__(f"checkpoint {generation} is damaged: {path}: {reason}")
+
+
+def _ignore_closed_loop_callbacks() -> None:
+    """A failed read leaves tensorstore callbacks aimed at orbax's closed event loop; Python
+    reports each one as an 'unraisable' RuntimeError. Drop those (the failure itself is raised)."""
+    import sys
+
+    previous = sys.unraisablehook
+    if getattr(previous, "_cemrl_filter", False):
+        return
+
+    def hook(unraisable):
+        if isinstance(unraisable.exc_value, RuntimeError) and "Event loop is closed" in str(
+            unraisable.exc_value
+        ):
+            return
+        previous(unraisable)
+
+    hook._cemrl_filter = True
+    sys.unraisablehook = hook
 
 
 @dataclass(frozen=True)
@@ -147,19 +180,32 @@ class Checkpointer:
         )
 
     def read_meta(self, generation: int | None = None) -> dict[str, Any]:
-        """The metadata of a checkpoint (the latest by default), without reading its arrays."""
+        """The metadata of a checkpoint (the latest by default), without reading its arrays.
+
+        Raises CheckpointDamaged, naming the file, if it cannot be read."""
         generation = self._resolve(generation)
         ocp = self._ocp
-        restored = self._manager.restore(
-            generation, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
-        )
-        return restored.meta
+        path = self.directory / str(generation) / "meta" / "metadata"
+        try:
+            restored = self._manager.restore(
+                generation, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
+            )
+            meta = restored.meta
+            if not isinstance(meta, dict) or not {"leaves", "user"} <= set(meta):
+                raise ValueError("not the metadata of a checkpoint")
+        except Exception as e:  # noqa: BLE001 - orbax raises many kinds; all mean unreadable
+            reason = str(e) or type(e).__name__
+            if not path.is_file():
+                reason = "missing"
+            raise CheckpointDamaged(generation, path, reason) from e
+        return meta
 
     def restore(self, target: PyTree, generation: int | None = None) -> Restored:
         """Restores into the structure of `target` (arrays or `jax.ShapeDtypeStruct`s).
 
-        Raises ValueError, naming the leaves, if the checkpoint's leaves differ in path, shape or
-        dtype from `target`'s, e.g. because the config changes the size of the replay buffer.
+        Raises CheckpointMismatch (a ValueError), naming the leaves, if the checkpoint's leaves
+        differ in path, shape or dtype from `target`'s, e.g. because the config changes the size
+        of the replay buffer; CheckpointDamaged, naming the file, if one cannot be read.
         """
         generation = self._resolve(generation)
         meta = self.read_meta(generation)
@@ -167,15 +213,21 @@ class Checkpointer:
         errors = _shape_errors(saved, expected)
         if errors:
             shown = "; ".join(errors[:6]) + ("; ..." if len(errors) > 6 else "")
-            raise ValueError(
+            raise CheckpointMismatch(
                 f"checkpoint {self.directory / str(generation)} does not fit this config: {shown}"
             )
         ocp = self._ocp
-        restored = self._manager.restore(
-            generation, args=ocp.args.Composite(arrays=ocp.args.StandardRestore())
-        )
+        try:
+            restored = self._manager.restore(
+                generation, args=ocp.args.Composite(arrays=ocp.args.StandardRestore())
+            )
+            stored = restored.arrays["state"]
+            if sorted(stored) != [f"{i:05d}" for i in range(len(saved))]:
+                raise ValueError("the stored leaves are not those its metadata lists")
+        except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many kinds
+            _ignore_closed_loop_callbacks()
+            raise self._damaged(generation, saved, e) from e
         payload = restored.arrays
-        stored = payload["state"]
         target_leaves, treedef = jax.tree.flatten(target)
         leaves = []
         for i, leaf in enumerate(target_leaves):
@@ -188,6 +240,22 @@ class Checkpointer:
         extra = {k: np.asarray(v) for k, v in payload.get("extra", {}).items()}
         state = jax.tree.unflatten(treedef, leaves)
         return Restored(state=state, arrays=extra, meta=meta["user"], generation=generation)
+
+    def _damaged(self, generation: int, leaves: list[dict], error: Exception) -> CheckpointDamaged:
+        """Which file of the arrays item failed, as precisely as the error tells."""
+        arrays = self.directory / str(generation) / "arrays"
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        index_file = arrays / "_METADATA"
+        try:
+            json.loads(index_file.read_text())
+        except (OSError, ValueError) as e:
+            why = "missing" if not index_file.exists() else f"not valid JSON ({e})"
+            return CheckpointDamaged(generation, index_file, why)
+        match = re.search(r"state\.(\d{5})", reason)
+        if match and int(match.group(1)) < len(leaves):
+            index = int(match.group(1))
+            reason = f"leaf {index} ({leaves[index]['path']}) cannot be read: {reason}"
+        return CheckpointDamaged(generation, arrays, reason)
 
     def _resolve(self, generation: int | None) -> int:
         if generation is None:

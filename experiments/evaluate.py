@@ -5,10 +5,12 @@
 
 Loads `<run dir>/policy/` (the final mean actor, or the latest checkpoint's for a run that is
 still going), plays deterministic episodes from `jax.random.key(--key + i)`, prints each return
-and writes into `<run dir>/eval/` (or --out): `returns.json`, and a replay of the first episode:
-`replay.html` (Brax's viewer: open it in a browser) for Brax environments, `replay.png` (the
-point's paths in the plane) for the toy environments. Exit status 2 for a run without a policy or
-an environment whose observation/action sizes differ from the policy's.
+and writes into `<run dir>/eval/` (or --out): `returns.json`, and a replay: `replay.html` (Brax's
+viewer with its scripts inlined, so it opens offline: the first episode) for Brax environments,
+`replay.png` (the point's paths in the plane, every episode) for the toy environments. Exit status
+2 for bad arguments (e.g. --episode-length 0, --out naming a file), a run without a policy or an
+environment whose observation/action sizes differ from the policy's; 4 if a file cannot be
+written.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ with contextlib.redirect_stdout(io.StringIO()):  # mujoco prints "Failed to impo
     from cemrl_jax.envs import TOY_ENVS, make_env, observation_size
     from cemrl_jax.networks import Actor
     from cemrl_jax.rollout import rollout
+    from experiments.rundir import EXIT_IO, FileSystemError, doing
+    from experiments.runner import quiet_libraries
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -42,7 +46,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--key", type=int, default=0, help="episode i starts from key(key + i)")
     parser.add_argument("--env", default=None, help="another environment (default: the run's)")
     parser.add_argument("--backend", default=None, help="another Brax backend")
-    parser.add_argument("--episode-length", type=int, default=None, help="default: the run's")
+    parser.add_argument(
+        "--episode-length", type=int, default=None, help="steps per episode (the run's)"
+    )
     parser.add_argument("--out", type=Path, default=None, help="default: <run dir>/eval")
     parser.add_argument("--no-replay", action="store_true", help="only print the returns")
     return parser.parse_args(argv)
@@ -66,7 +72,11 @@ def _render_brax(env, key, actor: Actor, params, episode_length: int, path: Path
     ended = np.flatnonzero(np.asarray(done) > 0)
     num = int(ended[0]) + 1 if ended.size else episode_length  # frames up to the termination
     frames = [first] + [jax.tree.map(lambda x, i=i: x[i], states) for i in range(num)]
-    path.write_text(html.render(env.sys, frames))
+    from experiments.viewer import self_contained
+
+    text = self_contained(html.render(env.sys, frames))
+    with doing("write", path):
+        path.write_text(text)
 
 
 def _plot_toy(episodes, path: Path, radius: float | None) -> None:
@@ -94,7 +104,8 @@ def _plot_toy(episodes, path: Path, radius: float | None) -> None:
     ax.set_title("mean actor: paths from the starts (dots) to the target")
     ax.legend(loc="upper right")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    with doing("write", path):
+        fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
@@ -105,9 +116,14 @@ def evaluate(args: argparse.Namespace) -> int:
     info = json.loads((policy_dir / "policy.json").read_text())
     env_name = args.env or info["env"]
     backend = args.backend or info["backend"]
-    episode_length = args.episode_length or info["episode_length"]
+    episode_length = info["episode_length"] if args.episode_length is None else args.episode_length
     if args.episodes < 1:
         raise ValueError(f"--episodes={args.episodes} must be >= 1")
+    if episode_length < 1:
+        raise ValueError(f"--episode-length={episode_length} must be >= 1")
+    out = args.out or args.run_dir / "eval"
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"cannot write the evaluation into {out}: it is a file, not a folder")
     env = make_env(  # the physics the policy was trained on
         env_name, backend, info.get("solver_iterations", 0), info.get("solver_ls_iterations", 0)
     )
@@ -127,9 +143,10 @@ def evaluate(args: argparse.Namespace) -> int:
     episodes = jax.device_get(play(keys))
     returns = np.asarray(episodes.episode_return, np.float64)
     lengths = np.asarray(episodes.length)
+    physics = "pure JAX" if env_name in TOY_ENVS else backend
     state = "final" if info.get("final") else f"generation {info.get('generation')} (not final)"
     print(
-        f"{info['algo']} policy of seed {seed} ({state}) on {env_name} ({backend}), "
+        f"{info['algo']} policy of seed {seed} ({state}) on {env_name} ({physics}), "
         f"{args.episodes} episodes of at most {episode_length} steps:"
     )
     for i, (ret, length) in enumerate(zip(returns, lengths, strict=True)):
@@ -139,8 +156,8 @@ def evaluate(args: argparse.Namespace) -> int:
         f"max {returns.max():.4g}"
     )
 
-    out = args.out or args.run_dir / "eval"
-    out.mkdir(parents=True, exist_ok=True)
+    with doing("create the folder", out):
+        out.mkdir(parents=True, exist_ok=True)
     record = {
         "env": env_name,
         "backend": backend,
@@ -150,7 +167,8 @@ def evaluate(args: argparse.Namespace) -> int:
         "returns": returns.tolist(),
         "lengths": lengths.tolist(),
     }
-    (out / "returns.json").write_text(json.dumps(record, indent=2) + "\n")
+    with doing("write", out / "returns.json"):
+        (out / "returns.json").write_text(json.dumps(record, indent=2) + "\n")
     if not args.no_replay:
         if env_name in TOY_ENVS:
             path = out / "replay.png"
@@ -164,11 +182,15 @@ def evaluate(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
+    quiet_libraries()
     try:
         status = evaluate(args)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    except FileSystemError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(EXIT_IO)
     if status:
         sys.exit(status)
 

@@ -5,16 +5,26 @@
   python -m experiments.plot runs/ --by algo,pop_size    # one curve per (algo, pop_size)
 
 Each curve is the return of the mean actor against counted environment steps (`eval_env_steps`:
-the steps at which that actor was formed), for all seeds of all runs that share an environment
-and a label (the algorithm by default): the mean over seeds with a 68% confidence band (mean ±
-one standard error), and the median dotted. Seeds are interpolated onto a common grid that ends
-where the shortest of them ends. Works on runs that are still going.
+the steps at which that actor was formed) over the seeds of comparable runs: runs are grouped by
+their whole config apart from the seed (algorithm, environment, budget, every hyper-parameter;
+the options that never change results, `loop_unroll` and `flat_optimizer`, aside), so runs of
+another budget or setting become curves of their own instead of extra seeds. A curve shows the
+mean over seeds with a 68% confidence band (mean ± one standard error) and the median dotted;
+`--by` names the keys its label shows (the keys in which curves of the same label differ are
+added). Seeds are interpolated onto a common grid that ends where the shortest of them ends; the
+command says so whenever that cuts a longer seed. It prints what it grouped. Works on runs that
+are still going.
+
+Exit status: 0, 2 for bad arguments (an unknown --by key, --out naming a file) or nothing to
+plot, 4 if a file cannot be written.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
+import difflib
 import io
 import sys
 from collections import defaultdict
@@ -24,6 +34,31 @@ import numpy as np
 import yaml
 
 RUN_FILES = ("config.yaml", "metrics.csv")
+EXIT_USAGE, EXIT_IO = 2, 4
+# Config keys that never change what is computed (beyond float rounding): not a reason to split.
+SAME_RESULTS = ("loop_unroll", "flat_optimizer", "max_generations")
+
+
+@dataclasses.dataclass
+class SeedCurve:
+    run: Path
+    seed: int
+    steps: np.ndarray
+    values: np.ndarray
+
+
+@dataclasses.dataclass
+class Group:
+    """Comparable runs: one curve."""
+
+    env: str
+    config: dict
+    seeds: list[SeedCurve] = dataclasses.field(default_factory=list)
+    label: str = ""
+
+    @property
+    def runs(self) -> list[Path]:
+        return sorted({s.run for s in self.seeds})
 
 
 def find_runs(paths: list[Path]) -> list[Path]:
@@ -56,16 +91,21 @@ def read_metrics(path: Path) -> dict[str, np.ndarray]:
     return columns
 
 
-def load_curves(runs: list[Path], by: list[str], y: str):
-    """{env: {label: [(steps, returns) per seed]}}."""
-    curves: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+def _freeze(value):
+    return tuple(value) if isinstance(value, list) else value
+
+
+def load_groups(runs: list[Path], y: str) -> list[Group]:
+    """The seeds of `runs`, grouped by their config apart from the seed."""
+    groups: dict[tuple, Group] = {}
     for run in runs:
         config = yaml.safe_load((run / "config.yaml").read_text())["config"]
         metrics = read_metrics(run / "metrics.csv")
         if y not in metrics or "seed" not in metrics:
             continue
+        key = tuple(sorted((k, _freeze(v)) for k, v in config.items() if k not in SAME_RESULTS))
+        group = groups.setdefault(key, Group(config["env"], config))
         x_name = "eval_env_steps" if "eval_env_steps" in metrics else "env_steps"
-        label = ", ".join(str(config.get(k)) if k == "algo" else f"{k}={config.get(k)}" for k in by)
         for seed in np.unique(metrics["seed"]):
             rows = metrics["seed"] == seed
             if "evaluated" in metrics:  # the baselines repeat their latest evaluation between
@@ -73,8 +113,74 @@ def load_curves(runs: list[Path], by: list[str], y: str):
             x, values = metrics[x_name][rows], metrics[y][rows]
             order = np.argsort(x, kind="stable")
             if len(x):
-                curves[config["env"]][label].append((x[order], values[order]))
+                group.seeds.append(SeedCurve(run, int(seed), x[order], values[order]))
+    return [g for g in groups.values() if g.seeds]
+
+
+def label_groups(groups: list[Group], by: list[str]) -> None:
+    """Each group's label: its `by` values, plus the keys that tell apart groups of one env
+    that would otherwise share a label."""
+
+    def base(g: Group) -> str:
+        return ", ".join(
+            str(g.config.get(k)) if k == "algo" else f"{k}={_fmt(g.config.get(k))}" for k in by
+        )
+
+    clashes: dict[tuple[str, str], list[Group]] = defaultdict(list)
+    for g in groups:
+        clashes[(g.env, base(g))].append(g)
+    for (_, label), members in clashes.items():
+        differ = []
+        if len(members) > 1:
+            keys = sorted(set().union(*(m.config for m in members)) - set(SAME_RESULTS))
+            differ = [k for k in keys if len({_freeze(m.config.get(k)) for m in members}) > 1]
+        for m in members:
+            extra = ", ".join(f"{k}={_fmt(m.config.get(k))}" for k in differ)
+            m.label = ", ".join(p for p in (label, extra) if p)
+
+
+def _fmt(value) -> str:
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(map(str, value)) + "]"
+    return str(value)
+
+
+def load_curves(runs: list[Path], by: list[str], y: str):
+    """{env: {label: [(steps, returns) per seed]}}: one label per group of comparable runs."""
+    groups = load_groups(runs, y)
+    label_groups(groups, by)
+    curves: dict[str, dict[str, list]] = defaultdict(dict)
+    for g in groups:
+        curves[g.env][g.label] = [(s.steps, s.values) for s in g.seeds]
     return curves
+
+
+def describe(group: Group) -> list[str]:
+    """What a curve is made of, and where its common grid cuts a seed."""
+    n = len(group.seeds)
+    runs = group.runs
+    lines = [
+        f"  {group.label}: {n} seed{'s' if n > 1 else ''} from {len(runs)} "
+        f"run{'s' if len(runs) > 1 else ''} ({', '.join(str(r) for r in runs)})"
+    ]
+    seen: dict[int, list[Path]] = defaultdict(list)
+    for s in group.seeds:
+        seen[s.seed].append(s.run)
+    for seed, where in sorted(seen.items()):
+        if len(where) > 1:
+            lines.append(
+                f"    note: seed {seed} appears in {len(where)} runs of the same config "
+                f"({', '.join(map(str, where))}): they count as {len(where)} seeds"
+            )
+    ends = [s.steps[-1] for s in group.seeds]
+    if n > 1 and min(ends) < max(ends):
+        short = group.seeds[int(np.argmin(ends))]
+        cut = sum(e > min(ends) for e in ends)
+        lines.append(
+            f"    cut at {min(ends):,.0f} steps, where seed {short.seed} of {short.run} ends: "
+            f"{cut} longer seed(s) reach up to {max(ends):,.0f} steps"
+        )
+    return lines
 
 
 def aggregate(seed_curves, points: int = 200):
@@ -116,6 +222,11 @@ def plot_env(env: str, by_label, out: Path, y: str) -> Path:
     return path
 
 
+def fail(message: str, status: int = EXIT_USAGE) -> None:
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(status)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.plot",
@@ -126,22 +237,42 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--by", default="algo", help="config keys that label a curve (algo)")
     parser.add_argument("--y", default="eval_return", help="metrics.csv column (eval_return)")
     args = parser.parse_args(argv)
+    from cemrl_jax.config import Config
+
+    keys = [f.name for f in dataclasses.fields(Config)]
+    by = [k.strip() for k in args.by.split(",") if k.strip()]
+    for key in by:
+        if key not in keys:
+            close = difflib.get_close_matches(key, keys, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            fail(f"--by {key}: not a config key{hint}; the keys are cemrl_jax.Config's fields")
+    if not by:
+        fail("--by names no key")
+    if args.out.exists() and not args.out.is_dir():
+        fail(f"cannot write plots into {args.out}: it is a file, not a folder")
     runs = find_runs(args.paths)
     if not runs:
-        print(
-            f"error: no run directories (with {' and '.join(RUN_FILES)}) in "
-            f"{' '.join(map(str, args.paths))}",
-            file=sys.stderr,
+        fail(
+            f"no run directories (with {' and '.join(RUN_FILES)}) in "
+            f"{' '.join(map(str, args.paths))}"
         )
-        sys.exit(2)
-    curves = load_curves(runs, [k.strip() for k in args.by.split(",") if k.strip()], args.y)
-    if not curves:
-        print(f"error: no rows with column {args.y!r} in {len(runs)} run(s)", file=sys.stderr)
-        sys.exit(2)
-    for env, by_label in sorted(curves.items()):
-        path = plot_env(env, by_label, args.out, args.y)
-        seeds = sum(len(c) for c in by_label.values())
-        print(f"{path}: {len(by_label)} curve(s), {seeds} seed(s)")
+    groups = load_groups(runs, args.y)
+    if not groups:
+        fail(f"no rows with column {args.y!r} in {len(runs)} run(s)")
+    label_groups(groups, by)
+    by_env: dict[str, list[Group]] = defaultdict(list)
+    for g in groups:
+        by_env[g.env].append(g)
+    for env, members in sorted(by_env.items()):
+        by_label = {g.label: [(s.steps, s.values) for s in g.seeds] for g in members}
+        try:
+            path = plot_env(env, by_label, args.out, args.y)
+        except OSError as e:
+            fail(f"cannot write the plot of {env} into {args.out}: {e.strerror or e}", EXIT_IO)
+        seeds = sum(len(g.seeds) for g in members)
+        print(f"{path}: {len(members)} curve(s), {seeds} seed(s)")
+        for g in sorted(members, key=lambda g: g.label):
+            print("\n".join(describe(g)))
 
 
 if __name__ == "__main__":

@@ -31,6 +31,8 @@ DETERMINISTIC_FLAG = "--xla_gpu_deterministic_ops=true"
 with contextlib.redirect_stdout(io.StringIO()):  # mujoco prints "Failed to import warp" here
     import cemrl_jax  # noqa: F401
 from cemrl_jax.config import ALGOS, Config  # noqa: E402
+from experiments import rundir  # noqa: E402
+from experiments.checks import check_useful  # noqa: E402
 from experiments.runner import (  # noqa: E402
     EXIT_USAGE,
     Runner,
@@ -113,6 +115,39 @@ def check_overrides(argv: list[str]) -> None:
             )
 
 
+def _plain_value(overrides, key: str) -> str | None:
+    override = overrides.get(key)
+    if override is None or override.is_sweep_override() or override.is_delete():
+        return None
+    value = override.value()
+    return None if value is None else str(value)
+
+
+def run_dir_of(argv: list[str]) -> Path | None:
+    """The run directory a single run will use, where the command line names it (resume= or
+    hydra.run.dir=); UsageError if it names two different ones."""
+    overrides = {o.key_or_group: o for o in (_parse_overrides(argv) or [])}
+    resume = _plain_value(overrides, "resume")
+    explicit = _plain_value(overrides, "hydra.run.dir")
+    if resume is not None and explicit is not None:
+        if os.path.realpath(resume) != os.path.realpath(explicit):
+            raise UsageError(
+                f"resume={resume} continues that run in its own directory; hydra.run.dir={explicit}"
+                " would be ignored. To continue a copy elsewhere, copy the directory and resume "
+                "the copy"
+            )
+    return Path(resume or explicit) if (resume or explicit) else None
+
+
+def run_dir_is_resume(argv: list[str]) -> bool:
+    overrides = {o.key_or_group: o for o in (_parse_overrides(argv) or [])}
+    return _plain_value(overrides, "resume") is not None
+
+
+def is_multirun(argv: list[str]) -> bool:
+    return any(a in ("-m", "--multirun") for a in argv)
+
+
 def deterministic_requested(argv: list[str]) -> bool:
     """`deterministic=true` on the command line, or in the config of the run being resumed."""
     overrides = {o.key_or_group: o for o in (_parse_overrides(argv) or [])}
@@ -182,6 +217,12 @@ def build(values: dict[str, Any], explicit: list[str]) -> tuple[Config, RunOptio
     return config, options, resume
 
 
+def validate_job(values: dict[str, Any], explicit: list[str]) -> None:
+    """What a job checks before it compiles, without building its environment's trainer."""
+    config, _, _ = build(values, explicit)
+    check_useful(config)
+
+
 def train(cfg) -> None:
     """Hydra's task: one run in Hydra's output directory (the run directory itself on resume)."""
     status = _train(cfg)
@@ -205,10 +246,10 @@ def _train(cfg) -> int:
         runner = Runner(config, options, run_dir, resume=resume is not None)
     except ValueError as e:
         fail(str(e))
-    try:
-        return runner.run()
-    finally:
-        runner.close()
+    except rundir.FileSystemError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(rundir.EXIT_IO)
+    return runner.run_and_close()
 
 
 def _register_hydra() -> None:
@@ -245,13 +286,35 @@ def _main(argv: list[str] | None) -> None:
     import hydra
 
     argv = list(sys.argv[1:] if argv is None else argv)
+    if any(a in ("--help", "-h") for a in argv):
+        from experiments.cli_help import help_text
+
+        print(help_text())
+        return
     try:
         check_overrides(argv)
+        run_dir = None if is_multirun(argv) else run_dir_of(argv)
     except UsageError as e:
         fail(str(e))
+    quiet_libraries()
+    _register_hydra()
+    if is_multirun(argv):  # every job's config, before the first job starts
+        from experiments.sweep import check_sweep
+
+        try:
+            check_sweep(argv, CONF_DIR, validate_job, UsageError)
+        except UsageError as e:
+            fail(str(e))
+    elif run_dir is not None and (run_dir.is_dir() or not run_dir_is_resume(argv)):
+        try:  # held until the process ends, before Hydra writes into the directory
+            rundir.acquire(run_dir)
+        except ValueError as e:
+            fail(str(e))
+        except rundir.FileSystemError as e:
+            print(f"error: {e}", file=sys.stderr)
+            sys.exit(rundir.EXIT_IO)
     if deterministic_requested(argv):
         set_deterministic()
-    _register_hydra()
     sys.argv = [sys.argv[0], *argv]
     hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")(train)()
 

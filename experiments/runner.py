@@ -19,9 +19,7 @@ import logging
 import math
 import os
 import shutil
-import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +37,11 @@ from cemrl_jax.envs import TOY_ENVS, with_warp_worlds
 from cemrl_jax.logger import MetricsLogger, order_columns
 from cemrl_jax.memory import check_fits
 from cemrl_jax.train import make_trainer
+from experiments import rundir
+from experiments.checks import check_useful
+from experiments.compiling import compile_notice
+from experiments.interrupt import GenerationClock, StopRequest, fmt_duration
+from experiments.resume import check_fixed_keys, restore_newest_intact
 
 log = logging.getLogger("experiments")
 
@@ -65,8 +68,8 @@ class RunOptions:
     progress: bool = True  # a progress bar on a terminal, else a status line every 30 s
     tensorboard: bool = True  # TensorBoard event files under <run dir>/tb
     wandb: bool = False  # log to Weights & Biases too (needs `pip install wandb`)
-    wandb_project: str = "cemrl_jax"
-    wandb_entity: str | None = None
+    wandb_project: str = "cemrl_jax"  # the W&B project (wandb=true)
+    wandb_entity: str | None = None  # the W&B entity (user or team); null: W&B's default
     deterministic: bool = False  # --xla_gpu_deterministic_ops=true (set before JAX starts)
     compile_cache: str | None = DEFAULT_COMPILE_CACHE  # JAX's persistent compilation cache
     retire_seeds: bool = True  # a finished seed leaves the vmapped batch (Runner._retire_finished)
@@ -96,6 +99,17 @@ class RunOptions:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+def last_complete_checkpoint(directory: str | os.PathLike) -> int | None:
+    """The newest generation whose checkpoint orbax has finished (renamed from its temporary
+    name): a plain directory listing, safe to call at any moment."""
+    try:
+        names = os.listdir(directory)
+    except OSError:
+        return None
+    done = [int(n) for n in names if n.isdigit() and os.path.isdir(os.path.join(directory, n))]
+    return max(done) if done else None
 
 
 def config_to_yaml_dict(config: Config) -> dict[str, Any]:
@@ -165,46 +179,7 @@ def make_driver(options: RunOptions, trainer):
 # --- signals, progress --------------------------------------------------------------------------
 
 
-class StopRequest:
-    """Turns the first SIGINT/SIGTERM into a request to stop after the current generation; a
-    second one of the same kind acts as usual (Ctrl-C raises KeyboardInterrupt)."""
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-    def __init__(self):
-        self.signum: int | None = None
-        self._previous: dict[int, Any] = {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for signum in self.SIGNALS:
-                if signal.getsignal(signum) is signal.SIG_IGN:
-                    continue  # e.g. SIGINT of a background job or under nohup: stay deaf to it
-                self._previous[signum] = signal.signal(signum, self._handle)
-        return self
-
-    def __exit__(self, *exc):
-        for signum, handler in self._previous.items():
-            signal.signal(signum, handler)
-        return False
-
-    def _handle(self, signum, frame):
-        self.signum = signum
-        signal.signal(signum, self._previous.get(signum, signal.SIG_DFL))
-        name = signal.Signals(signum).name
-        log.warning(
-            f"{name}: stopping after this generation and saving a checkpoint "
-            f"(send {name} again to stop at once, without saving)"
-        )
-
-
-def _fmt_duration(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "?"
-    seconds = int(seconds)
-    h, rest = divmod(seconds, 3600)
-    m, s = divmod(rest, 60)
-    return f"{h}h{m:02d}m" if h else (f"{m}m{s:02d}s" if m else f"{s}s")
+_fmt_duration = fmt_duration
 
 
 class Progress:
@@ -214,14 +189,30 @@ class Progress:
     with several seeds the throughput of all of them together is shown as well.
     """
 
-    def __init__(self, total: int, steps, enabled: bool, every_s: float = 30.0):
-        """`steps`: [num_seeds] counted steps so far."""
+    def __init__(
+        self,
+        total: int,
+        steps,
+        enabled: bool,
+        every_s: float = 30.0,
+        start_steps: int | None = None,
+    ):
+        """`steps`: [num_seeds] counted steps so far; `start_steps`: learning (gradient steps)
+        starts once the counted steps exceed it, None if the algorithm never learns from them.
+
+        The ETA is estimated from learning generations only: the earlier ones are far cheaper.
+        """
         self.total, self.enabled, self.every_s = total, enabled, every_s
+        self.start_steps = start_steps
         self.num_seeds = len(steps)
         initial = int(min(steps))
         self._bar = None
         self._start, self._start_steps, self._start_all = time.monotonic(), initial, sum(steps)
         self._last_line, self._last_generation = -math.inf, None
+        # time, slowest and fastest seed's steps at the previous update
+        self._previous = (self._start, initial, int(max(steps)))
+        learning = start_steps is None or int(max(steps)) > start_steps
+        self._learning_from = self._previous[:2] if learning else None
         if enabled and sys.stderr.isatty():
             from tqdm import tqdm
 
@@ -237,6 +228,7 @@ class Progress:
                 ncols=None if known else 100,
                 nrows=None if known else 20,
                 desc="training",
+                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]",
             )
 
     def redirect_logging(self):
@@ -246,15 +238,30 @@ class Progress:
 
         return logging_redirect_tqdm()
 
+    def eta(self, steps: int, now: float) -> str:
+        """Time left at the rate of the learning generations so far."""
+        if self._learning_from is None:
+            return f"ETA known once learning starts (after {self.start_steps:,} steps)"
+        t0, s0 = self._learning_from
+        if now <= t0 or steps <= s0:
+            return "ETA ?"
+        return f"ETA {_fmt_duration(max(self.total - steps, 0) * (now - t0) / (steps - s0))}"
+
     def update(self, steps, generation: int, ret: float, force=False):
         """`steps`: [num_seeds] counted steps; `ret`: the latest mean-actor return."""
         now = time.monotonic()
+        most = int(max(steps))
         steps, all_steps = int(min(steps)), int(sum(steps))
+        if self._learning_from is None and self._previous[2] > self.start_steps:
+            self._learning_from = self._previous[:2]  # the generation just measured learnt
+        self._previous = (now, steps, most)
         all_rate = (all_steps - self._start_all) / max(now - self._start, 1e-9)
         seeds = f" | {self.num_seeds} seeds: {all_rate:,.0f} steps/s" if self.num_seeds > 1 else ""
         if self._bar is not None:
             self._bar.update(max(0, min(steps, self.total) - self._bar.n))
-            self._bar.set_postfix_str(f"gen {generation} | return {ret:.4g}{seeds}")
+            self._bar.set_postfix_str(
+                f"gen {generation} | return {ret:.4g}{seeds} | {self.eta(steps, now)}"
+            )
             return
         if not self.enabled or (not force and now - self._last_line < self.every_s):
             return
@@ -262,11 +269,9 @@ class Progress:
             return  # the last line said it already
         self._last_line, self._last_generation = now, generation
         rate = (steps - self._start_steps) / max(now - self._start, 1e-9)
-        eta = (self.total - steps) / rate if rate > 0 else math.inf
         log.info(
             f"gen {generation} | {steps:,}/{self.total:,} steps ({100 * steps / self.total:.1f}%)"
-            f" | {rate:,.0f} steps/s{seeds} | return {ret:.4g} | "
-            f"ETA {_fmt_duration(max(eta, 0))}"
+            f" | {rate:,.0f} steps/s{seeds} | return {ret:.4g} | {self.eta(steps, now)}"
         )
 
     def close(self):
@@ -277,9 +282,25 @@ class Progress:
 # --- the run -------------------------------------------------------------------------------------
 
 
+class _LibraryNoise(logging.Filter):
+    """Drops MJX's "Using JAX default device" (logged on the root logger, once per model), and
+    orbax's tracebacks of a failed background write (the runner reports the error itself)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.name == "root" and f"{os.sep}mujoco{os.sep}" in record.pathname:
+            return record.levelno >= logging.WARNING
+        if record.name == "absl" and record.exc_info and record.levelno >= logging.ERROR:
+            return not isinstance(record.exc_info[1], OSError)
+        return True
+
+
+_NOISE_FILTER = _LibraryNoise()
+
+
 def quiet_libraries() -> None:
     """Orbax and MJX (through absl) and JAX log their every step at INFO: keep warnings only;
-    and drop Brax's notice that its own pipelines are unmaintained (we default to MJX)."""
+    drop MJX's device notice and Brax's notice that its own pipelines are unmaintained (we
+    default to MJX). Idempotent; call it again after logging is configured."""
     import warnings
 
     from absl import logging as absl_logging
@@ -287,6 +308,9 @@ def quiet_libraries() -> None:
     absl_logging.set_verbosity(absl_logging.WARNING)
     for name in ("absl", "jax", "orbax"):
         logging.getLogger(name).setLevel(logging.WARNING)
+    for logger in (logging.getLogger(), logging.getLogger("absl")):
+        if _NOISE_FILTER not in logger.filters:
+            logger.addFilter(_NOISE_FILTER)
     warnings.filterwarnings("ignore", message="Brax System, piplines and environments")
 
 
@@ -332,17 +356,23 @@ def run(
         logging.basicConfig(level=logging.INFO, format="%(message)s")
     quiet_libraries()
     runner = Runner(config, options, Path(run_dir), resume)
-    try:
-        return runner.run()
-    finally:
-        runner.close()
+    return runner.run_and_close()
 
 
 class Runner:
     """One run: the checks and the restore happen in `__init__`, compiling and training in `run`."""
 
     def __init__(self, config: Config, options: RunOptions, run_dir: Path, resume: bool):
+        self.lock = rundir.acquire(run_dir)  # before anything reads or writes the directory
+        try:
+            self._setup(config, options, run_dir, resume)
+        except BaseException:
+            self.lock.release()
+            raise
+
+    def _setup(self, config: Config, options: RunOptions, run_dir: Path, resume: bool):
         self.config, self.options, self.run_dir, self.resume = config, options, run_dir, resume
+        check_useful(config)
         self.seeds = options.seeds
         if options.compile_cache:
             cache = os.path.expanduser(options.compile_cache)
@@ -360,10 +390,10 @@ class Runner:
         self._announce()
         self.keys = jax.vmap(jax.random.key)(jnp.asarray(self.seeds, dtype=jnp.uint32))
         self.init = jax.jit(jax.vmap(self.trainer.init))
-        run_dir.mkdir(parents=True, exist_ok=True)
-        self.checkpointer = Checkpointer(
-            run_dir / "checkpoints", options.keep_checkpoints, options.async_checkpoint
-        )
+        with rundir.doing("open the checkpoints folder", run_dir / "checkpoints"):
+            self.checkpointer = Checkpointer(
+                run_dir / "checkpoints", options.keep_checkpoints, options.async_checkpoint
+            )
         self.logger: MetricsLogger | None = None
         self.history: list[dict[str, Any]] = []  # every row logged so far (checkpointed with it)
         self.columns: list[str] = []
@@ -373,6 +403,7 @@ class Runner:
         self.wall_before = 0.0  # wall-clock of earlier sessions of a resumed run
         self.started = time.monotonic()
         self.last_checkpoint: int | None = None
+        self.clock = GenerationClock()  # measured generation times (for a Ctrl-C's message)
         self.state = None  # the seeds in `active`, stacked on a leading axis
         self.active = list(range(len(self.seeds)))  # indices into seeds of the rows of state
         self.retired: dict[int, Any] = {}  # index into seeds -> the state of a finished seed
@@ -396,18 +427,21 @@ class Runner:
             raise ValueError(
                 f"resume={self.run_dir}: no complete checkpoint in {self.checkpointer.directory}"
             )
-        saved = self.checkpointer.read_meta(latest)["user"]
-        changes = config_changes(saved["config"], self.config.to_dict())
-        if saved["seeds"] != self.seeds:
-            raise ValueError(
-                f"cannot resume: the run trains seeds {saved['seeds']}, not {self.seeds}"
-            )
+
+        def check_meta(saved):
+            check_fixed_keys(saved["config"], self.config.to_dict())
+            if saved["seeds"] != self.seeds:
+                raise ValueError(
+                    f"cannot resume: the run trains seeds {saved['seeds']}, not {self.seeds}"
+                )
+
+        def changes_from(saved):
+            return config_changes(saved["config"], self.config.to_dict())
+
         abstract = jax.eval_shape(self.init, self.keys)
-        try:
-            restored = self.checkpointer.restore(abstract, latest)
-        except ValueError as e:
-            hint = f" (changed: {', '.join(changes)})" if changes else ""
-            raise ValueError(f"cannot resume with this config{hint}: {e}") from None
+        restored = restore_newest_intact(self.checkpointer, abstract, check_meta, changes_from)
+        saved = restored.meta
+        changes = changes_from(saved)
         self.state = restored.state
         self.columns = list(saved["columns"])
         arrays = restored.arrays
@@ -443,17 +477,18 @@ class Runner:
 
     def _compile(self):
         start = time.monotonic()
-        if self.state is None:
-            self.state = self.init(self.keys)
-        init_time = time.monotonic() - start
-        self._retire_finished()  # a resumed run whose fast seeds are done compiles for the rest
-        step = self._lower()
+        with compile_notice("compiling the training step", self.options.compile_cache) as notice:
+            if self.state is None:
+                self.state = self.init(self.keys)
+            init_time = time.monotonic() - start
+            self._retire_finished()  # a resumed run whose fast seeds are done compiles for the rest
+            step = self._lower()
         step_time = time.monotonic() - start - init_time
         chunk = self.options.chunk
         parts = ([f"init {init_time:.1f} s"] if not self.resume else []) + [
             f"{chunk} generation{'s' if chunk > 1 else ''} {step_time:.1f} s"
         ]
-        log.info(f"compiled in {init_time + step_time:.1f} s ({', '.join(parts)})")
+        log.info(f"compiled in {init_time + step_time:.1f} s ({', '.join(parts)}){notice.cache}")
         return step
 
     def _lower(self):
@@ -513,8 +548,31 @@ class Runner:
     def done(self) -> bool:
         return bool((self.total_steps >= self.config.total_steps).all())
 
+    def run_and_close(self) -> int:
+        """`run`, then `close`; a file-system failure is one line and EXIT_IO."""
+        try:
+            status = self.run()
+        except (rundir.FileSystemError, OSError) as e:
+            if not isinstance(e, rundir.FileSystemError):
+                e = rundir.FileSystemError("write into the run directory", self.run_dir, e)
+            log.error(f"error: {e}; {self.intact_checkpoints()}")
+            with contextlib.suppress(Exception):  # orbax re-raises the failed write: reported
+                self.close()
+            return rundir.EXIT_IO
+        self.close()
+        return status
+
+    def intact_checkpoints(self) -> str:
+        """Which checkpoints are complete on disk (a signal handler may call this)."""
+        complete = last_complete_checkpoint(self.checkpointer.directory)
+        if complete is None:
+            return "no checkpoint was completed"
+        where = self.checkpointer.directory
+        return f"the last complete checkpoint is generation {complete} in {where}"
+
     def run(self) -> int:
-        write_run_config(self.run_dir, self.config, self.options)
+        with rundir.doing("write", self.run_dir / CONFIG_FILE):
+            write_run_config(self.run_dir, self.config, self.options)
         if self.done:  # a resumed run that had finished: nothing to compile
             self._save_policy()
             log.info(
@@ -531,10 +589,14 @@ class Runner:
             self.logger = self._make_logger()
         self.started = time.monotonic()
         progress = Progress(
-            self.config.total_steps, self.total_steps.tolist(), self.options.progress
+            self.config.total_steps,
+            self.total_steps.tolist(),
+            self.options.progress,
+            start_steps=self.config.start_steps if self.config.uses_critic else None,
         )
+        stop = StopRequest(self.clock, self.intact_checkpoints)
         try:
-            with StopRequest() as stop, progress.redirect_logging():
+            with stop, progress.redirect_logging():
                 status = self._loop(step, stop, progress)
         finally:
             progress.close()
@@ -542,13 +604,19 @@ class Runner:
 
     def _loop(self, step, stop: StopRequest, progress: Progress) -> int:
         while not self.done and stop.signum is None:
+            learning = self.config.uses_critic and (
+                int(self.total_steps.max()) > self.config.start_steps
+            )
+            self.clock.start(learning)
             self.state, metrics, prog = step(self.state, self.budget)
             metrics, prog = jax.device_get((metrics, prog))  # leaves [len(active), chunk]
+            self.clock.stop()
             rows = self._rows(metrics)
             if self.logger is None:
                 self.columns = order_columns(list(rows[0]))
                 self.logger = self._make_logger()
-            self.logger.log(rows)
+            with rundir.doing("append to", self.run_dir / "metrics.csv"):
+                self.logger.log(rows)
             self.total_steps[self.active] = prog["total_steps"]
             self.generation = int(prog["generation"].max())  # an active seed ran every call
             bad = next((r for r in rows if int(r.get("nonfinite", 0)) != 0), None)
@@ -561,8 +629,9 @@ class Runner:
             progress.update(self.total_steps.tolist(), self.generation, self.mean_return)
             if not self.done and self._retire_finished():
                 start = time.monotonic()
-                step = self._lower()
-                log.info(f"compiled in {time.monotonic() - start:.1f} s")
+                with compile_notice("compiling for the remaining seeds", None) as notice:
+                    step = self._lower()
+                log.info(f"compiled in {time.monotonic() - start:.1f} s{notice.cache}")
             every = self.options.checkpoint_every  # at multiples of it, also after a resume
             if (
                 every
@@ -575,7 +644,8 @@ class Runner:
             self.checkpoint()
         else:  # a resumed run that was already complete: make sure its policy is there
             self._save_policy()
-        self.checkpointer.wait()
+        with rundir.doing("write checkpoints into", self.checkpointer.directory):
+            self.checkpointer.wait()
         if stop.signum is not None:
             log.warning(
                 f"stopped at generation {self.generation} ({int(self.total_steps.min()):,} steps)"
@@ -675,11 +745,13 @@ class Runner:
             "cemrl_jax": cemrl_jax.__version__,
         }
         state = self._full_state()
-        self.checkpointer.save(self.generation, state, arrays, meta)
+        with rundir.doing(f"write checkpoint {self.generation} into", self.checkpointer.directory):
+            self.checkpointer.save(self.generation, state, arrays, meta)
         self.last_checkpoint = self.generation
         self._save_policy(state)
         if self.logger is not None:
-            self.logger.flush()
+            with rundir.doing("flush the logs in", self.run_dir):
+                self.logger.flush()
 
     def _save_policy(self, state=None) -> None:
         params = _policy_params(self._full_state() if state is None else state)
@@ -711,9 +783,13 @@ class Runner:
         }
         host = jax.device_get(params)
         by_seed = {s: jax.tree.map(lambda x, i=i: x[i], host) for i, s in enumerate(self.seeds)}
-        save_policy(self.run_dir / "policy", by_seed, info)
+        with rundir.doing("save the policy into", self.run_dir / "policy"):
+            save_policy(self.run_dir / "policy", by_seed, info)
 
     def close(self) -> None:
-        self.checkpointer.close()
-        if self.logger is not None:
-            self.logger.close()
+        try:
+            self.checkpointer.close()
+            if self.logger is not None:
+                self.logger.close()
+        finally:
+            self.lock.release()
