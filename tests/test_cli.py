@@ -267,3 +267,34 @@ def test_wandb_logs_one_step_per_generation_when_enabled(tmp_path, monkeypatch):
     )
     assert calls[2] == "finish" and (tmp_path / "wandb_id.txt").read_text() == "abc123\n"
     assert (tmp_path / "metrics.csv").read_text().splitlines()[1] == "0,1,80,1.5"
+
+
+def test_a_run_says_it_is_compiling_before_it_compiles(run):
+    _, result = run
+    lines = result.stderr.splitlines()
+    compiling = next(
+        i for i, line in enumerate(lines) if line.startswith("compiling the training step ...")
+    )
+    compiled = next(i for i, line in enumerate(lines) if line.startswith("compiled in"))
+    assert compiling < compiled
+
+
+def test_evaluate_names_a_toy_task_s_physics_and_refuses_bad_arguments(run, tmp_path, capsys):
+    from experiments import evaluate
+
+    run_dir, _ = run
+    evaluate.main([str(run_dir), "--episodes", "1", "--no-replay"])
+    out = capsys.readouterr().out
+    assert "on toy_terminating (pure JAX)" in out and "(mjx)" not in out
+    for args, message in [
+        (["--episode-length", "0"], "error: --episode-length=0 must be >= 1"),
+        (
+            ["--out", str(run_dir / "config.yaml")],
+            f"error: cannot write the evaluation into {run_dir / 'config.yaml'}: it is a file",
+        ),
+    ]:
+        with pytest.raises(SystemExit) as exit_info:
+            evaluate.main([str(run_dir), "--no-replay", *args])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith(message) and err.count("\n") == 1, err

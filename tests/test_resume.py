@@ -158,3 +158,78 @@ def test_resuming_a_complete_run_does_nothing(tmp_path, reference, caplog):
         assert run(Config.from_dict(saved["config"]), options, run_dir, resume=True) == 0
     assert "is complete" in caplog.text and "compiled" not in caplog.text
     assert sorted(os.listdir(run_dir / "checkpoints")) == before
+
+
+# --- a damaged newest checkpoint ------------------------------------------------------------------
+
+
+def _truncate_an_array_file(generation_dir: Path) -> Path:
+    files = [p for p in (generation_dir / "arrays").rglob("*") if p.is_file() and "/d/" in str(p)]
+    biggest = max(files, key=lambda p: p.stat().st_size)
+    with biggest.open("r+b") as f:
+        f.truncate(biggest.stat().st_size // 2)
+    return generation_dir / "arrays"
+
+
+def _empty_the_array_index(generation_dir: Path) -> Path:
+    (generation_dir / "arrays" / "_METADATA").write_text("")
+    return generation_dir / "arrays" / "_METADATA"
+
+
+def _cut_the_metadata(generation_dir: Path) -> Path:
+    path = generation_dir / "meta" / "metadata"
+    text = path.read_text()
+    path.write_text(text[: len(text) // 2])
+    return path
+
+
+@pytest.mark.parametrize(
+    "damage", [_truncate_an_array_file, _empty_the_array_index, _cut_the_metadata]
+)
+def test_a_damaged_newest_checkpoint_is_skipped_and_the_run_ends_like_an_uninterrupted_one(
+    tmp_path, reference, damage
+):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference, run_dir)
+    ck = Checkpointer(run_dir / "checkpoints")
+    newest, previous = ck.all()[-1], ck.all()[-2]
+    ck.close()
+    damaged = damage(run_dir / "checkpoints" / str(newest))
+
+    result = run_cli(f"resume={run_dir}", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert f"warning: skipping checkpoint {newest}: {damaged}: " in result.stderr
+    assert "cannot resume with this config" not in result.stderr
+    assert "Traceback" not in result.stderr and "Event loop is closed" not in result.stderr
+    assert f"resuming {run_dir} at generation {previous}" in result.stderr
+    assert (run_dir / "damaged_checkpoints" / str(newest)).is_dir()  # kept, out of the way
+    assert metrics_without_wall_time(run_dir) == metrics_without_wall_time(reference)
+    for seed in (0, 1):
+        name = f"policy/seed{seed}.msgpack"
+        assert (run_dir / name).read_bytes() == (reference / name).read_bytes()
+    ours, theirs = final_checkpoint(run_dir), final_checkpoint(reference)
+    assert ours.generation == theirs.generation == newest
+    assert_same_tree(ours.state, theirs.state)
+
+
+def test_resume_refuses_a_population_change_naming_the_key(reference):
+    from experiments.run import build
+    from experiments.runner import Runner
+
+    config, options, resume = build(
+        {"resume": str(reference), "pop_size": 20}, ["resume", "pop_size"]
+    )
+    assert config.pop_size == 20
+    with pytest.raises(ValueError, match=r"cannot change pop_size 4 -> 20"):
+        Runner(config, options, Path(resume), resume=True)
+
+
+def test_resume_with_another_hydra_run_dir_is_refused(tmp_path, reference, capsys):
+    from experiments import run as cli
+
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main([f"resume={reference}", f"hydra.run.dir={tmp_path / 'elsewhere'}"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: resume={reference} continues that run in its own directory")
+    assert err.count("\n") == 1 and not (tmp_path / "elsewhere").exists()
