@@ -165,10 +165,11 @@ def test_the_brax_replay_page_needs_nothing_from_the_network():
     from experiments.replay_html import self_contained
 
     page = self_contained(html.render_from_json('{"bodies": []}', 480, True, None))
-    assert not re.search(
-        r"https?://(?!www\.apache|opensource|github|lil-gui|three)",
-        page.split("/*! Bundled license information")[0].replace("http://www.apache.org", ""),
-    ), "a URL"
+    code = page.split("/*! Bundled license information")[0]  # license comments name URLs
+    code = re.sub(r"http://www\.w3\.org/[\w/.]*", "", code)  # XML namespaces, never fetched
+    code = re.sub(r"/\*!.*?\*/", "", code, flags=re.S)  # license headers
+    url = re.search(r".{0,60}https?://.{0,40}", code)
+    assert url is None, url.group(0)
     assert not re.search(r"""\b(src|href)\s*=\s*["']""", page)
     assert "importmap" not in page and "new BraxViewer.Viewer(domElement, system)" in page
     scripts = re.findall(r"<script>\n(.*?)\n</script>", page, re.S)

@@ -9,17 +9,20 @@ two generations.
 
 from __future__ import annotations
 
+import csv
 import hashlib
 import os
 import re
 import shutil
 import signal
+import statistics
 import subprocess
 import sys
 import textwrap
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import CLI_TINY_ARGS, tiny_config
 from test_resume import cli_command, run_cli, shared_cache, wait_for_rows
@@ -132,7 +135,7 @@ SLOW_RUN = textwrap.dedent(
 def test_first_ctrl_c_says_how_long_the_generation_takes_the_second_stops_at_once(tmp_path):
     from experiments.interrupt import EXIT_ABORTED
 
-    config = tiny_config(env="toy_slow", total_steps=100_000, buffer_size=1000).to_dict()
+    config = {**tiny_config(total_steps=100_000).to_dict(), "env": "toy_slow"}
     script = SLOW_RUN.replace("SLEEP", "1.5").replace("CONFIG", repr(config))
     run_dir = tmp_path / "run"
     proc = subprocess.Popen(
@@ -156,9 +159,14 @@ def test_first_ctrl_c_says_how_long_the_generation_takes_the_second_stops_at_onc
     assert proc.returncode == EXIT_ABORTED, err
     assert took < 1.5, f"the second SIGINT took {took:.1f} s to end the process"  # < one reset
     first = next(line for line in err.splitlines() if line.startswith("SIGINT: stopping after"))
-    assert "the generation in flight started" in first and re.search(
-        r"generations take [34]s", first
-    ), first
+    match = re.search(
+        r"the generation in flight started (\d+)s ago and generations take (\d+)s", first
+    )
+    assert match and "more" in first, first
+    with (run_dir / "metrics.csv").open() as f:  # the generation times the rows tell
+        walls = sorted({float(r["wall_time"]) for r in csv.DictReader(f)})
+    measured = statistics.median(np.diff(walls))
+    assert measured > 1.0 and abs(int(match.group(2)) - measured) <= 1.0, (first, measured)
     ck = Checkpointer(run_dir / "checkpoints")
     complete = ck.latest()
     ck.close()

@@ -34,20 +34,3 @@ hydra:
   output_subdir: ${cemrl_output_subdir:${resume}}   # Hydra's record; not rewritten on resume
   job:
     name: run
-  help:
-    app_name: experiments.run
-    header: |
-      python -m experiments.run [key=value ...]: train CEM-RL (CEM-TD3 on Brax ant by default).
-        python -m experiments.run env=hopper num_seeds=10     10 seeds vmapped in one program
-        python -m experiments.run -m env=hopper seed=0,1,2    a sweep, one run after another
-        python -m experiments.run resume=<run dir>            continue a stopped run
-    footer: |
-      Every key below can be overridden as key=value. A run writes config.yaml, metrics.csv,
-      tb/, checkpoints/ and policy/ into its directory (runs/<env>/<algo>/<time>-seed<k>).
-    template: |
-      ${hydra.help.header}
-      == Groups (env=<name>, algo=<name>) ==
-      $APP_CONFIG_GROUPS
-      == Keys and their values ==
-      $CONFIG
-      ${hydra.help.footer}
