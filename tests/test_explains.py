@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import re
 import shutil
 import subprocess
@@ -141,7 +142,7 @@ def test_evaluate_keeps_brax_s_maintenance_warning_out(tmp_path):
         "action_size": 3,
         "seeds": [0],
     }
-    (tmp_path / "policy" / "policy.json").write_text(yaml.safe_dump(info))
+    (tmp_path / "policy" / "policy.json").write_text(json.dumps(info))
     result = subprocess.run(
         [sys.executable, "-m", "experiments.evaluate", str(tmp_path), "--no-replay"],
         cwd=REPO,
@@ -154,6 +155,7 @@ def test_evaluate_keeps_brax_s_maintenance_warning_out(tmp_path):
         line for line in result.stderr.strip().splitlines() if line.startswith("error: ")
     ], result.stderr
     assert "not actively being maintained" not in result.stderr
+    assert "this environment has obs_size=11" in result.stderr  # hopper was loaded
 
 
 # --- a self-contained replay ----------------------------------------------------------------------
