@@ -41,7 +41,9 @@ class Config:
     # --- CEM ----------------------------------------------------------------------------------
     pop_size: int = 10  # individuals sampled per generation
     num_learners: int = 5  # the first num_learners individuals take TD3 gradient steps
-    num_elites: int = 5  # top individuals (by fitness) that form the new mean and variance
+    # top individuals (by fitness) that form the new mean and variance; None: pop_size // 2, the
+    # reference's rule (resolved when the Config is built; `replace` keeps following pop_size)
+    num_elites: int | None = None
     sigma_init: float = 1e-3  # initial CEM *variance* (std ~ 0.0316), as in the reference
     damp_init: float = 1e-3  # initial extra variance (epsilon) added after each update
     damp_final: float = 1e-5  # the value the extra variance decays towards (sigma_end)
@@ -97,6 +99,10 @@ class Config:
             if isinstance(value, list):
                 object.__setattr__(self, name, tuple(value))
         _check_types(self)
+        # A plain attribute, not a field: whether num_elites follows pop_size (see `replace`).
+        object.__setattr__(self, "_elites_follow_pop_size", self.num_elites is None)
+        if self.num_elites is None:
+            object.__setattr__(self, "num_elites", self.pop_size // 2)
         _check_values(self)
 
     # --- derived values -------------------------------------------------------------------------
@@ -128,6 +134,9 @@ class Config:
         return math.ceil(self.total_steps / self.episodes_per_generation) + 1
 
     def replace(self, **changes: Any) -> Config:
+        """A copy with `changes`; a num_elites that was not given follows the new pop_size."""
+        if self._elites_follow_pop_size and "num_elites" not in changes:
+            changes["num_elites"] = None
         return dataclasses.replace(self, **changes)
 
     @classmethod
@@ -146,8 +155,9 @@ class Config:
 
 
 def _expected_type(field: dataclasses.Field) -> Any:
+    kind = str(field.type).removesuffix(" | None")  # an optional field: checked when given
     return {"str": str, "int": int, "float": float, "bool": bool}.get(
-        str(field.type), tuple if "tuple" in str(field.type) else None
+        kind, tuple if "tuple" in kind else None
     )
 
 
@@ -155,7 +165,7 @@ def _check_types(config: Config) -> None:
     for field in dataclasses.fields(config):
         value = getattr(config, field.name)
         expected = _expected_type(field)
-        if expected is None:
+        if expected is None or (value is None and str(field.type).endswith("| None")):
             continue
         if expected is float and isinstance(value, int) and not isinstance(value, bool):
             object.__setattr__(config, field.name, float(value))

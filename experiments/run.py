@@ -147,7 +147,7 @@ def set_deterministic() -> None:
 
 def _coerce_ints(values: dict[str, Any], cls) -> dict[str, Any]:
     """`total_steps=1e6` reads as a float; take it as the integer it names."""
-    types = {f.name: str(f.type) for f in dataclasses.fields(cls)}
+    types = {f.name: str(f.type).removesuffix(" | None") for f in dataclasses.fields(cls)}
     out = dict(values)
     for key, value in values.items():
         if types.get(key) == "int" and isinstance(value, float) and value.is_integer():

@@ -267,3 +267,23 @@ def test_wandb_logs_one_step_per_generation_when_enabled(tmp_path, monkeypatch):
     )
     assert calls[2] == "finish" and (tmp_path / "wandb_id.txt").read_text() == "abc123\n"
     assert (tmp_path / "metrics.csv").read_text().splitlines()[1] == "0,1,80,1.5"
+
+
+def compose(*overrides: str) -> Config:
+    """The Config `python -m experiments.run <overrides>` would train (Hydra's compose API)."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from experiments import run as cli
+
+    cli._register_hydra()
+    with initialize_config_dir(config_dir=str(cli.CONF_DIR), version_base="1.3"):
+        cfg = hydra_compose(config_name="config", overrides=list(overrides))
+    return cli.build(OmegaConf.to_container(cfg, resolve=True), list(overrides))[0]
+
+
+def test_pop_size_alone_sets_half_as_many_elites_from_the_command_line():
+    assert compose("env=toy", "pop_size=20").num_elites == 10
+    assert compose("env=toy", "pop_size=20", "num_elites=4").num_elites == 4
+    assert compose("env=toy").num_elites == 5

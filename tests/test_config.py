@@ -209,3 +209,15 @@ def test_swimmer_is_generalized_only():
 def test_config_is_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         Config(env="toy").pop_size = 4
+
+
+def test_num_elites_follows_half_the_population_unless_given():
+    """The reference's rule, K = pop_size // 2, whenever num_elites is not given."""
+    assert Config(env="toy", pop_size=20).num_elites == 10
+    assert Config(env="toy", pop_size=6, num_learners=3).num_elites == 3
+    assert Config(env="toy", pop_size=20, num_elites=3).num_elites == 3  # given: kept
+    # replace() keeps the rule of the config it starts from.
+    assert Config(env="toy").replace(pop_size=20).num_elites == 10
+    assert Config(env="toy", num_elites=4).replace(pop_size=20).num_elites == 4
+    with pytest.raises(ValueError, match="num_elites"):
+        Config(env="toy", pop_size=4, num_learners=2, num_elites=5)
