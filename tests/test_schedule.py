@@ -1,7 +1,8 @@
 """The vectorised gradient phase equals the reference's sequential loop over the learners.
 
-Reference (docs/faithfulness.md, 'gradient schedule'): for learner i = 0..L-1 in turn, actor_steps // L
-critic steps with target actions from learner i as sampled, then actor_steps actor steps of
+Reference (docs/faithfulness.md, 'gradient schedule'): for learner i = 0..L-1 in turn,
+actor_steps // L critic steps with target actions from learner i as sampled, then actor_steps actor
+steps of
 learner i from a fresh Adam against the critic as it is now. `train.gradient_phase` runs the critic
 blocks in a `lax.scan` and the actor blocks at once under `jax.vmap`.
 """
