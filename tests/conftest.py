@@ -78,6 +78,20 @@ def tiny_config(**overrides) -> Config:
     return Config(**{**TINY, **overrides})
 
 
+def compose(*overrides: str) -> Config:
+    """The Config `python -m experiments.run <overrides>` would train (Hydra's compose API)."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from experiments import run as cli
+
+    cli._register_hydra()
+    with initialize_config_dir(config_dir=str(cli.CONF_DIR), version_base="1.3"):
+        cfg = hydra_compose(config_name="config", overrides=list(overrides))
+    return cli.build(OmegaConf.to_container(cfg, resolve=True), list(overrides))[0]
+
+
 @pytest.fixture(scope="session")
 def make_config():
     """The `tiny_config` helper, as a fixture."""

@@ -16,7 +16,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import pytest
 import yaml
-from conftest import CLI_TINY_ARGS
+from conftest import CLI_TINY_ARGS, compose
 
 from cemrl_jax import Config
 
@@ -269,21 +269,32 @@ def test_wandb_logs_one_step_per_generation_when_enabled(tmp_path, monkeypatch):
     assert (tmp_path / "metrics.csv").read_text().splitlines()[1] == "0,1,80,1.5"
 
 
-def compose(*overrides: str) -> Config:
-    """The Config `python -m experiments.run <overrides>` would train (Hydra's compose API)."""
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-    from omegaconf import OmegaConf
-
-    from experiments import run as cli
-
-    cli._register_hydra()
-    with initialize_config_dir(config_dir=str(cli.CONF_DIR), version_base="1.3"):
-        cfg = hydra_compose(config_name="config", overrides=list(overrides))
-    return cli.build(OmegaConf.to_container(cfg, resolve=True), list(overrides))[0]
-
-
 def test_pop_size_alone_sets_half_as_many_elites_from_the_command_line():
     assert compose("env=toy", "pop_size=20").num_elites == 10
     assert compose("env=toy", "pop_size=20", "num_elites=4").num_elites == 4
     assert compose("env=toy").num_elites == 5
+
+
+# Khadka & Tumer's run_erl.py, Parameters: (elite_fraction, synch_period, num_evals) per task.
+RUN_ERL = {
+    "hopper": (0.3, 1, 5),
+    "ant": (0.3, 1, 1),
+    "walker2d": (0.2, 10, 3),
+    "reacher": (0.2, 10, 5),
+    "halfcheetah": (0.1, 10, 1),
+    "swimmer": (0.1, 10, 1),
+}
+
+
+@pytest.mark.parametrize("env", sorted(RUN_ERL))
+def test_erl_takes_the_authors_settings_for_each_environment(env):
+    config = compose(f"env={env}", "algo=erl")
+    got = (config.erl_elite_fraction, config.erl_sync_period, config.erl_num_evals)
+    assert got == RUN_ERL[env]
+    assert (config.actor_hidden, config.actor_lr, config.batch_size) == ((128, 128), 5e-5, 128)
+
+
+def test_erl_environment_settings_leave_other_algorithms_and_overrides_alone():
+    assert compose("env=hopper", "algo=erl", "erl_num_evals=2").erl_num_evals == 2
+    other = compose("env=hopper", "algo=cem_td3")
+    assert (other.erl_elite_fraction, other.erl_sync_period, other.erl_num_evals) == (0.1, 10, 1)

@@ -299,3 +299,28 @@ def test_learner_output_layer_starts_at_a_tenth():
     pop_out = state.pop["params"]["MLP_0"]["TorchDense_2"]["kernel"]
     bound = 1 / np.sqrt(8)  # PyTorch's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
     assert np.abs(out).max() <= 0.1 * bound < np.abs(pop_out).max()  # learner scaled, pop. not
+
+
+def test_the_documented_erl_settings_are_the_code_s():
+    """docs/faithfulness.md's ERL tables and erl.py's note name the values the code uses."""
+    import re
+    from pathlib import Path
+
+    from conftest import compose
+
+    text = (Path(__file__).parents[1] / "docs" / "faithfulness.md").read_text()
+    section = text[text.index("## ERL") :]
+    default = compose("env=halfcheetah", "algo=erl")  # a task without settings of its own
+    settings = dict(re.findall(r"`(erl_\w+)=([0-9.]+)`", section))
+    assert settings.get("erl_mutation_std") == "0.1"  # their released mutate_inplace
+    for name, value in settings.items():
+        assert getattr(default, name) == float(value), name
+    rows = re.findall(r"^\| (\w+) \| ([0-9.]+) \| (\d+) \| (\d+) \|$", section, re.M)
+    assert {env for env, *_ in rows} >= {"hopper", "ant", "walker2d", "reacher"}
+    for env, fraction, period, evals in rows:
+        config = compose(f"env={env}", "algo=erl")
+        got = (config.erl_elite_fraction, config.erl_sync_period, config.erl_num_evals)
+        assert got == (float(fraction), int(period), int(evals)), env
+    # The docstring's note on the mutation strength: the released code's value, our default.
+    stated = re.findall(r"mut_strength = ([0-9.]+)", erl.__doc__)
+    assert stated and all(float(v) == default.erl_mutation_std for v in stated), stated

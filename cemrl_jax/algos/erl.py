@@ -17,14 +17,18 @@ One `step` is one generation of their `Agent.train()` (run_erl.py):
 
 Defaults and where they come from (ShawK91/Evolutionary-Reinforcement-Learning, run_erl.py and
 core/mod_neuro_evo.py at the NeurIPS'18 code; the paper's Table of hyper-parameters):
-  pop_size 10; erl_elite_fraction 0.1 (their 0.2 on Walker2d/Reacher, 0.3 on Hopper/Ant);
-  tournament size 3; erl_crossover_prob 0.0 (selected pairs; unselected pairs always cross);
-  erl_mutation_prob 0.9; erl_mutation_frac 0.1; erl_super_mutation_prob 0.05,
-  erl_super_mutation_std 10; erl_reset_prob 0.05 (reset w <- N(0, 1)); erl_sync_period 10 (their
-  1 on Hopper/Ant); erl_num_evals 1 (their 5 on Hopper/Reacher, 3 on Walker2d); learning starts
-  at > 5 x batch_size transitions; OU noise theta 0.15, sigma 0.2, scale 0.3, never reset between
-  episodes (their OUNoise). erl_mutation_std 0.1 is the paper's "mutation strength"; the code file
-  we read has 0.05 (unsure which produced the published curves).
+  pop_size 10; erl_elite_fraction 0.1; tournament size 3; erl_crossover_prob 0.0 (selected pairs;
+  unselected pairs always cross); erl_mutation_prob 0.9; erl_mutation_frac 0.1;
+  erl_super_mutation_prob 0.05, erl_super_mutation_std 10; erl_reset_prob 0.05 (reset
+  w <- N(0, 1)); erl_sync_period 10; erl_num_evals 1; learning starts at > 5 x batch_size
+  transitions; OU noise theta 0.15, sigma 0.2, scale 0.3, never reset between episodes (their
+  OUNoise). erl_mutation_std 0.1 is the released code's `mut_strength = 0.1` (mutate_inplace),
+  the paper's "mutation strength".
+  run_erl.py sets three of these per task, and so do the presets
+  experiments/conf/algo_env/erl_<env>.yaml (`env=hopper algo=erl`): elite fraction 0.3 on
+  Hopper/Ant and 0.2 on Walker2d/Reacher; synchronisation every generation on Hopper/Ant; 5
+  episodes per fitness on Hopper/Reacher and 3 on Walker2d. Its per-task frame budgets (2M to 8M)
+  are not taken: every algorithm here runs `total_steps` counted steps.
 Their DDPG differs from CEM-RL's defaults: actor 128-128 tanh with LayerNorm, actor lr 5e-5,
 critic lr 5e-4, tau 1e-3, batch 128, critic gradient norm clipped at 10, and an ELU critic that
 embeds state and action separately. `REFERENCE_OVERRIDES` sets the ones our shared fields can

@@ -5,6 +5,8 @@ defaults:
   - cemrl_config
   - env: ant
   - algo: cem_td3
+  # an algorithm's settings for one environment, where it has any: algo_env/<algo>_<env>.yaml
+  - optional algo_env: ${algo}_${env}
   - override hydra/job_logging: cemrl
   - _self_
 

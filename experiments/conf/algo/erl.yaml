@@ -1,6 +1,7 @@
 # @package _global_
 # ERL (Khadka & Tumer, NeurIPS 2018) with its published defaults (cemrl_jax/algos/erl.py), and
-# its DDPG learner's own settings (erl.REFERENCE_OVERRIDES).
+# its DDPG learner's own settings (erl.REFERENCE_OVERRIDES). Their per-task settings (Hopper, Ant,
+# Walker2d, Reacher) are in experiments/conf/algo_env/erl_<env>.yaml.
 algo: erl
 actor_hidden: [128, 128]
 layer_norm: true
