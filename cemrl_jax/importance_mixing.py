@@ -4,7 +4,7 @@ The previous generation's CEM-only individuals z_i ~ p_old (with the fitness the
 mixed with fresh samples z'_i ~ p_new, both diagonal Gaussians over the actor's parameters:
 
     for i = 1..N:                                                     (N = CEM-only slots)
-        keep z_i      if min(1, p_new(z_i)  / p_old(z_i))  > rand1    (reused: not simulated)
+        keep z_i      if min(1, p_new(z_i)  / p_old(z_i))  > rand1    (reused: not played)
         accept z'_i   if max(0, 1 - p_old(z'_i) / p_new(z'_i)) > rand2
         stop as soon as N individuals are gathered
     more than N (N + 1): drop one of them uniformly at random;  fewer: fill with fresh samples.
@@ -17,9 +17,11 @@ terms cancel), so nothing under- or overflows on ~1e5-dimensional genomes.
 
 The reference implementation pairs reused fitness with the wrong individuals and applies the
 mechanism to the learners too; we follow the paper: only CEM-only individuals enter the archive,
-and a reused individual keeps its own fitness and is neither simulated, counted nor re-stored.
-The next generation's gradient budget (`actor_steps`) is the steps actually simulated, so a
-generation that reuses individuals trains less; the reference's es_grad_im.py instead trains for
+and a reused individual keeps its own fitness and is not played again: it is an inactive slot
+of the play batch (cemrl_jax/train.py), so it is neither counted nor re-stored and never keeps the
+batch running. The next generation's gradient budget (`actor_steps`) is the steps actually
+played, so a generation that reuses individuals trains less; the reference's es_grad_im.py
+instead trains for
 `actor_steps + reused_steps` (and re-inserts the reused transitions), i.e. as if nothing had been
 reused. We keep the critic trained pro rata to new experience, as in every other generation.
 """
@@ -47,7 +49,7 @@ class MixingState:
 class Mixed(NamedTuple):
     samples: Params  # every leaf [num_mixed, ...]: the new CEM-only individuals
     fitness: jax.Array  # [num_mixed] the old fitness where reused (0 elsewhere)
-    reused: jax.Array  # [num_mixed] bool: an old individual, not to be simulated again
+    reused: jax.Array  # [num_mixed] bool: an old individual, not to be played again
 
 
 def init(mean: Params, var: Params, num_mixed: int) -> MixingState:

@@ -17,9 +17,16 @@ The evaluated mean actor is the one that generated this population, i.e. the mea
 `total_steps` counted steps before this generation; metrics log it against those steps
 (`eval_env_steps`). Evaluation steps are neither counted nor stored, as in the reference.
 
+`metrics["play_steps"]` is the number of time steps the play batch ran: the longest of its
+episodes, since the batch stops once every episode has ended (`rollout_batch`).
+
 Variants (off by default): `importance_mixing` refills the CEM-only slots by the paper's
-Algorithm 2 (cemrl_jax.importance_mixing); reused individuals keep their fitness and are neither
-simulated, counted nor stored (`metrics["num_reused"]`). `action_noise` adds one episode per
+Algorithm 2 (cemrl_jax.importance_mixing); reused individuals keep their fitness and sit out the
+play batch as inactive slots (`rollout_batch(active=...)`): nothing of theirs is counted, scored
+or stored, and they never keep the batch running (`metrics["num_reused"]`). Under vmap an
+inactive slot is still stepped along with the others (the batch has a fixed shape), so reuse
+saves physics time only where the reused episodes would have outlasted every played one.
+`action_noise` adds one episode per
 learner with Gaussian action noise to the play batch; it is stored first and counted, and its
 return is logged (`noisy_return`) but is no fitness.
 
@@ -177,18 +184,35 @@ def fitness_metrics(config: Config, fitness: jax.Array, num_learners: int) -> Me
     return metrics
 
 
+def _batch_active(pop_active: jax.Array | None, num_more: int) -> jax.Array | None:
+    """`rollout_batch`'s active flags: the population's, then `num_more` active episodes."""
+    if pop_active is None:
+        return None
+    return jnp.concatenate([pop_active, jnp.ones((num_more,), bool)])
+
+
 def play(
-    config: Config, env: Env, actor: Actor, key, pop_params: Params, mean_params: Params
+    config: Config,
+    env: Env,
+    actor: Actor,
+    key,
+    pop_params: Params,
+    mean_params: Params,
+    pop_active: jax.Array | None = None,
 ) -> tuple[Episode, Episode]:
     """The population's episodes and the mean actor's evaluation episodes, in one vmapped batch.
 
-    Returns (population episodes, evaluation episodes), every leaf [pop_size | num_eval, ...].
+    `pop_active` [pop_size] bool (None: all): an inactive individual's episode is empty (length
+    0, return 0, nothing valid; see `rollout_batch`). Returns (population episodes, evaluation
+    episodes), every leaf [pop_size | num_eval, ...].
     """
     pop_size, num_eval = config.pop_size, config.num_eval_episodes
     eval_params = jax.tree.map(lambda m: jnp.broadcast_to(m, (num_eval, *m.shape)), mean_params)
     batch_params = jax.tree.map(lambda p, e: jnp.concatenate([p, e]), pop_params, eval_params)
     keys = jax.random.split(key, pop_size + num_eval)
-    episodes = rollout_batch(keys, env, actor.apply, batch_params, config.episode_length)
+    active = _batch_active(pop_active, num_eval)
+    length = config.episode_length
+    episodes = rollout_batch(keys, env, actor.apply, batch_params, length, active=active)
     # every leaf [pop_size + num_eval, episode_length, ...]
     return _take(episodes, slice(0, pop_size)), _take(episodes, slice(pop_size, None))
 
@@ -201,6 +225,7 @@ def play_noisy(
     pop_params: Params,
     mean_params: Params,
     learner_params: Params,
+    pop_active: jax.Array | None = None,
 ) -> tuple[Episode, Episode, Episode]:
     """`play` plus one episode per learner with Gaussian action noise, in the same batch.
 
@@ -221,8 +246,9 @@ def play_noisy(
     def policy(params, obs, noise_t):
         return jnp.clip(actor.apply(params, obs) + noise_t, -actor.max_action, actor.max_action)
 
+    active = _batch_active(pop_active, num_eval + num_noisy)
     episodes = rollout_batch(
-        jax.random.split(key_reset, num), env, policy, batch_params, length, noise
+        jax.random.split(key_reset, num), env, policy, batch_params, length, noise, active
     )
     return (
         _take(episodes, slice(0, pop_size)),
@@ -236,9 +262,9 @@ def mix_population(
 ) -> tuple[Params, jax.Array, jax.Array]:
     """Importance mixing of the CEM-only slots [num_learners:] (cemrl_jax.importance_mixing).
 
-    Returns the population, `reused` [pop_size] bool (not to be simulated) and the fitness the
+    Returns the population, `reused` [pop_size] bool (not to be played) and the fitness the
     reused individuals keep [pop_size]. The mixed slots are independent draws of the current
-    distribution (not mirrored). With elitism, the elite keeps the last slot and is simulated, as
+    distribution (not mirrored). With elitism, the elite keeps the last slot and is played, as
     without mixing.
     """
     mixed = mixing_lib.mix(key, state.mixing, state.cem.mean, state.cem.var)
@@ -312,11 +338,12 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
         # can equal split(k, n)[i]).
         key, key_ask, key_grad, key_play, key_mix = jax.random.split(state.key, 5)
         pop_params = cem.ask(key_ask, state.cem)  # every leaf [pop_size, ...]
-        critic, buffer, metrics = state.critic, state.replay, {}
+        critic, buffer, metrics, pop_active = state.critic, state.replay, {}, None
         if mixing:
             pop_params, reused, old_fitness = mix_population(
                 config, key_mix, state, pop_params, num_learners
             )
+            pop_active = ~reused  # a reused individual is not played again
 
         if uses_critic:
             learning = state.total_steps > config.start_steps
@@ -329,19 +356,17 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
 
         if action_noise:
             pop_episodes, eval_episodes, noisy_episodes = play_noisy(
-                config, env, actor, key_play, pop_params, state.cem.mean, trained
+                config, env, actor, key_play, pop_params, state.cem.mean, trained, pop_active
             )
         else:
             pop_episodes, eval_episodes = play(
-                config, env, actor, key_play, pop_params, state.cem.mean
+                config, env, actor, key_play, pop_params, state.cem.mean, pop_active
             )
         fitness = pop_episodes.episode_return  # [pop_size]
-        counted = pop_episodes.length.sum()
-        stored, store_mask = pop_episodes.transitions, pop_episodes.mask
-        if mixing:  # reused individuals keep their fitness and are neither counted nor stored
+        counted = pop_episodes.length.sum()  # a reused individual's empty episode counts 0
+        stored, store_mask = pop_episodes.transitions, pop_episodes.mask  # ... and stores nothing
+        if mixing:  # reused individuals keep their fitness
             fitness = jnp.where(reused, old_fitness, fitness)
-            counted = jnp.where(reused, 0, pop_episodes.length).sum()
-            store_mask = store_mask & ~reused[:, None]
         if action_noise:  # stored first and counted, as the reference's n_noisy episodes
             counted = counted + noisy_episodes.length.sum()
             stored = jax.tree.map(
@@ -372,6 +397,9 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
             generation=state.generation + 1,
             mixing=mixing_state,
         )
+        played = [pop_episodes, eval_episodes] + ([noisy_episodes] if action_noise else [])
+        # Time steps the play batch ran (each one physics step of every slot, under vmap).
+        metrics["play_steps"] = jnp.max(jnp.concatenate([e.length for e in played]))
         if mixing:
             metrics["num_reused"] = reused.sum()
         if action_noise:

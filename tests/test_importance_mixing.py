@@ -157,3 +157,48 @@ def test_cem_counts_only_simulated_individuals(cem_mixing_run):
     assert m["num_reused"][valid][0] == 0  # nothing to reuse in the first generation
     assert m["num_reused"][valid].sum() > 0
     assert (m["nonfinite"][valid] == 0).all()
+
+
+def test_reused_individuals_are_not_played():
+    """A generation that reuses every individual plays only the mean's evaluation episodes.
+
+    The archive holds still-standing individuals (zero parameters: action 0, so on
+    `toy_terminating` they would mostly last the whole time limit) and its distribution is the
+    current one, so Algorithm 2 keeps every one of them (p_new / p_old = 1) and accepts no new
+    sample (1 - p_old / p_new = 0). The mean runs away (action +1 on both axes) and leaves the
+    radius within 19 steps from any start, so the batch must stop then, not at the time limit.
+    """
+    from cemrl_jax import make_trainer
+    from cemrl_jax.rollout import rollout
+
+    config = tiny_config(
+        algo="cem", env="toy_terminating", importance_mixing=True, pop_size=4, num_learners=0,
+        episode_length=40, total_steps=400,
+    )  # fmt: skip
+    trainer = make_trainer(config)
+    state = trainer.init(jax.random.key(3))
+    out = f"TorchDense_{len(config.actor_hidden)}"
+
+    def runaway(path, x):
+        is_bias = any(getattr(k, "key", None) == out for k in path) and x.ndim == 1
+        return jnp.full_like(x, 5.0) if is_bias else jnp.zeros_like(x)
+
+    mean = jax.tree_util.tree_map_with_path(runaway, state.cem.mean)
+    still = jax.tree.map(lambda m: jnp.zeros((config.pop_size, *m.shape)), mean)
+    old_fitness = jnp.array([3.0, -1.0, 2.0, 0.5])
+    archive = im.MixingState(still, old_fitness, jnp.ones(4, bool), mean, state.cem.var)
+    state = state.replace(cem=state.cem.replace(mean=mean), mixing=archive)
+    # Played, a still-standing individual lasts the whole time limit from most starts.
+    lengths = [
+        int(rollout(k, trainer.env, trainer.actor.apply, jax.tree.map(lambda x: x[0], still), 40)
+            .length)
+        for k in jax.random.split(jax.random.key(4), 4)
+    ]  # fmt: skip
+    assert max(lengths) == config.episode_length
+
+    _, m = compile_fast(trainer.step, state)(state)
+    assert int(m["num_reused"]) == config.pop_size
+    assert int(m["env_steps"]) == 0  # nothing counted
+    np.testing.assert_allclose(float(m["fitness_mean"]), float(old_fitness.mean()), rtol=1e-6)
+    # The batch ran as long as the mean's runaway episodes, not as the reused ones would have.
+    assert 1 <= int(m["play_steps"]) <= 19 < config.episode_length
