@@ -1,11 +1,14 @@
 """Where a run's metrics go: `metrics.csv`, TensorBoard (tensorboardX) and, optionally, W&B.
 
-One row per generation and seed. The CSV is appended and flushed after every generation (so
-`tail -f` and `experiments.plot` work on a live run); on resume it is rewritten from the rows the
-checkpoint holds, so rows written after the last checkpoint by a killed process disappear, and
-TensorBoard hides them (`purge_step`). TensorBoard gets one sub-directory per seed (`tb/seed<k>`),
-so seeds overlay as runs; the mean actor's return is logged at the counted steps at which that
-actor was formed (`eval_env_steps`), everything else at the counted steps after the generation.
+One row per generation and seed, and a last one per seed for the evaluation of the final policy
+(`final_eval` 1; see `cemrl_jax.train.final_evaluation`). The CSV is appended and flushed after
+every generation (so `tail -f` and `experiments.plot` work on a live run); on resume it is
+rewritten from the rows the checkpoint holds, so rows written after the last checkpoint by a
+killed process disappear, and TensorBoard hides them (`purge_step`). TensorBoard gets one
+sub-directory per seed (`tb/seed<k>`), so seeds overlay as runs; the mean actor's return is logged
+at the counted steps at which that actor was formed (`eval_env_steps`), everything else at the
+counted steps after the generation (a row's NaN columns, such as the final row's unmeasured ones,
+are left out).
 """
 
 from __future__ import annotations
@@ -115,10 +118,11 @@ class MetricsLogger:
                 at = int(row.get("eval_env_steps", step)) if name.startswith("eval_") else step
                 writer.add_scalar(name, float(value), at)
         if self._wandb is not None:  # one W&B step per generation, seeds as key prefixes
-            by_generation: dict[int, dict[str, float]] = {}
-            for row in rows:
+            by_generation: dict[tuple[int, bool], dict[str, float]] = {}
+            for row in rows:  # the final evaluation's row (same generation) is a step of its own
                 prefix = f"seed{int(row['seed'])}/" if self._multi_seed else ""
-                values = by_generation.setdefault(int(row["generation"]), {})
+                at = (int(row["generation"]), bool(row.get("final_eval", False)))
+                values = by_generation.setdefault(at, {})
                 values.update({prefix + k: float(v) for k, v in row.items() if k != "seed"})
             for values in by_generation.values():
                 self._wandb.log(values)

@@ -15,7 +15,10 @@ One generation, all on device, no host round-trip:
 
 The evaluated mean actor is the one that generated this population, i.e. the mean formed at
 `total_steps` counted steps before this generation; metrics log it against those steps
-(`eval_env_steps`). Evaluation steps are neither counted nor stored, as in the reference.
+(`eval_env_steps`). Evaluation steps are neither counted nor stored, as in the reference. Once
+the budget is reached, the final mean (after the last `tell`, the one the reference scores last)
+is evaluated once more, uncounted: the last row, at the final step count (`final_evaluation`,
+used by `make_train` and by the runner alike).
 
 `metrics["play_steps"]` is the number of time steps the play batch ran: the longest of its
 episodes, since the batch stops once every episode has ended (`rollout_batch`).
@@ -76,6 +79,45 @@ class Trainer(NamedTuple):
     env: Env
     actor: Actor
     obs_size: int  # env's observation size (traced once here: Brax's property runs reset)
+    # (TrainState) -> (TrainState, Metrics): the policy the state deploys, evaluated once the
+    # budget is reached (neither counted nor stored); `final_evaluation` makes it the last row.
+    # None: the last row is the crossing generation's.
+    final_eval: Any = None
+
+
+# fold_in data of the final evaluation's key: its own stream, far from split's counters.
+FINAL_EVAL_STREAM = 0x7FFF_FFFF
+
+
+def final_evaluation(trainer: Trainer, state, row_shapes: dict) -> tuple[Any, Metrics]:
+    """The run's last row: `trainer.final_eval(state)` once the budget is reached.
+
+    The row has every column of a generation's row (`row_shapes`, so that it stacks with them):
+    what the evaluation measured; `generation` and `env_steps` as after the last generation;
+    `eval_env_steps` = `env_steps`, since the policy evaluated is the final one; `final_eval`
+    True. Every other column was not measured in this row: NaN (floats), 0 or False.
+    """
+    state, measured = trainer.final_eval(state)
+    unknown = sorted(set(measured) - set(row_shapes))
+    if unknown:
+        raise ValueError(f"final_eval measured {unknown}, which a generation's row lacks")
+
+    def unmeasured(s):
+        if jnp.issubdtype(s.dtype, jnp.inexact):
+            return jnp.full(s.shape, jnp.nan, s.dtype)
+        return jnp.zeros(s.shape, s.dtype)
+
+    row = {name: unmeasured(s) for name, s in row_shapes.items()}
+    counters = {
+        "generation": state.generation,
+        "env_steps": state.total_steps,
+        "eval_env_steps": state.total_steps,
+    }
+    for name, value in {**counters, **measured}.items():
+        if name in row:
+            row[name] = jnp.asarray(value, row[name].dtype).reshape(row[name].shape)
+    row["final_eval"] = jnp.bool_(True)
+    return state, row
 
 
 def _take(tree: Params, index) -> Params:
@@ -333,6 +375,21 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
             ),
         )
 
+    def final_eval(state: TrainState) -> tuple[TrainState, Metrics]:
+        """The final mean (after the last `tell`): `num_eval_episodes` deterministic episodes."""
+        num_eval = config.num_eval_episodes
+        keys = jax.random.split(jax.random.fold_in(state.key, FINAL_EVAL_STREAM), num_eval)
+        params = jax.tree.map(lambda m: jnp.broadcast_to(m, (num_eval, *m.shape)), state.cem.mean)
+        episodes = rollout_batch(keys, env, actor.apply, params, config.episode_length)
+        returns = episodes.episode_return
+        named = {"eval_return": returns, "physics_overflow": episodes.physics_overflow}
+        return state, {
+            "eval_return": returns.mean(),
+            "eval_return_std": returns.std(),
+            "play_steps": episodes.length.max(),
+            "nonfinite": guards.nonfinite_mask(named),
+        }
+
     def step(state: TrainState) -> tuple[TrainState, Metrics]:
         # key_mix: its own stream (not derived from key_ask, which cem.ask splits: fold_in(k, i)
         # can equal split(k, n)[i]).
@@ -437,36 +494,51 @@ def make_cem_rl_trainer(config: Config) -> Trainer:
         )
         return new_state, metrics
 
-    return Trainer(init=init, step=step, env=env, actor=actor, obs_size=obs_size)
+    return Trainer(init, step, env, actor, obs_size, final_eval)
 
 
 def make_train(config: Config):
     """`train(key) -> (final_state, metrics)`: the whole run until `total_steps` counted steps.
 
-    `metrics` holds one row per generation, every leaf `[config.generation_bound]`; rows where
-    `metrics["valid"]` is false were never reached. Works under `jax.jit(jax.vmap(train))(keys)`.
+    `metrics` holds one row per generation and, once the budget is reached, the final
+    evaluation's row (`final_evaluation`: `final_eval` True, right after the last generation's),
+    every leaf `[config.generation_bound + 1]`; rows where `metrics["valid"]` is false were never
+    reached. Works under `jax.jit(jax.vmap(train))(keys)`.
     """
     trainer = make_trainer(config)
-    num_rows = config.generation_bound
+    max_generations = config.generation_bound
+    num_rows = max_generations + 1
 
     def train(key: jax.Array) -> tuple[TrainState, Metrics]:
         state = trainer.init(key)
         row_shapes = jax.eval_shape(trainer.step, state)[1]
         log = jax.tree.map(lambda s: jnp.zeros((num_rows, *s.shape), s.dtype), row_shapes)
         log["valid"] = jnp.zeros((num_rows,), bool)
+        log["final_eval"] = jnp.zeros((num_rows,), bool)
 
         def running(carry):
             state, _ = carry
-            return (state.total_steps < config.total_steps) & (state.generation < num_rows)
+            return (state.total_steps < config.total_steps) & (state.generation < max_generations)
+
+        def write(log, row, metrics):
+            metrics = {**metrics, "valid": jnp.bool_(True)}
+            return jax.tree.map(lambda column, x: column.at[row].set(x), log, metrics)
 
         def generation(carry):
             state, log = carry
             row = state.generation
             state, metrics = trainer.step(state)
-            metrics = {**metrics, "valid": jnp.bool_(True)}
-            log = jax.tree.map(lambda column, x: column.at[row].set(x), log, metrics)
+            return state, write(log, row, {**metrics, "final_eval": jnp.bool_(False)})
+
+        state, log = jax.lax.while_loop(running, generation, (state, log))
+        if trainer.final_eval is None:
             return state, log
 
-        return jax.lax.while_loop(running, generation, (state, log))
+        # Evaluated, then kept only if the budget was reached (not a `lax.cond`: under vmap it
+        # would run both branches anyway, and MuJoCo Warp's batching fails inside one).
+        reached = state.total_steps >= config.total_steps
+        evaluated, row = final_evaluation(trainer, state, row_shapes)
+        new = (evaluated, write(log, state.generation, row))
+        return jax.tree.map(lambda a, b: jnp.where(reached, a, b), new, (state, log))
 
     return train

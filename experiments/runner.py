@@ -38,7 +38,7 @@ from cemrl_jax.config import Config
 from cemrl_jax.envs import TOY_ENVS, with_warp_worlds
 from cemrl_jax.logger import MetricsLogger, order_columns
 from cemrl_jax.memory import check_fits
-from cemrl_jax.train import make_trainer
+from cemrl_jax.train import final_evaluation, make_trainer
 
 log = logging.getLogger("experiments")
 
@@ -125,13 +125,16 @@ def read_run_config(run_dir: str | os.PathLike) -> dict[str, Any]:
 
 
 def make_driver(options: RunOptions, trainer):
-    """`(state, budget) -> (state, metrics, progress)` over a leading seed axis, `chunk`
+    """`(state, budget) -> (state, metrics, final, progress)` over a leading seed axis, `chunk`
     generations per call, the state donated.
 
     budget: [] int32, config.total_steps, an argument rather than a constant so that resuming
     with a larger budget reuses the compiled program. metrics: every leaf `[num_seeds, chunk]`,
-    with `active` (a real generation: the seed had not reached the budget before it); progress:
-    `total_steps` and `generation` after the call, `[num_seeds]`.
+    with `active` (a real generation: the seed had not reached the budget before it); final: the
+    final evaluation's row of a seed that reached the budget in this call (`train.
+    final_evaluation`, as in `make_train`), every leaf `[num_seeds, 1]`, `active` where it is
+    one (the evaluation runs only in a call where some seed got there); progress: `total_steps`
+    and `generation` after the call, `[num_seeds]`.
     """
     guard = options.num_seeds > 1 or options.chunk > 1
 
@@ -146,7 +149,8 @@ def make_driver(options: RunOptions, trainer):
                 active, trainer.step, lambda s: (s, zeros), state
             )  # a finished seed keeps its state
         counters = {"generation": new_state.generation, "env_steps": new_state.total_steps}
-        return new_state, {**counters, **metrics, "active": active}
+        final_eval = jnp.bool_(False)
+        return new_state, {**counters, **metrics, "final_eval": final_eval, "active": active}
 
     def drive(state, budget):
         if options.chunk == 1:
@@ -159,7 +163,35 @@ def make_driver(options: RunOptions, trainer):
         progress = {"total_steps": state.total_steps, "generation": state.generation}
         return state, metrics, progress
 
-    return jax.jit(jax.vmap(drive, in_axes=(0, None)), donate_argnums=0)
+    def evaluate(state):  # one seed
+        row_shapes = jax.eval_shape(trainer.step, state)[1]
+        counters = ("generation", "env_steps")
+        shapes = {**{k: jax.ShapeDtypeStruct((), jnp.int32) for k in counters}, **row_shapes}
+        return final_evaluation(trainer, state, shapes)
+
+    def drive_all(state, budget):
+        before = state.total_steps
+        state, metrics, progress = jax.vmap(drive, in_axes=(0, None))(state, budget)
+        crossed = (before < budget) & (state.total_steps >= budget)  # [num_seeds]
+        if trainer.final_eval is None:
+            return state, metrics, {"active": jnp.zeros_like(crossed)[:, None]}, progress
+        batched = jax.vmap(evaluate)
+        shapes = jax.eval_shape(batched, state)
+
+        def skip(state):
+            return state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes[1])
+
+        # An unbatched predicate: a real branch, taken only in the call where a seed crossed.
+        evaluated, final = jax.lax.cond(crossed.any(), batched, skip, state)
+
+        def keep_crossed(new, old):
+            return jnp.where(crossed.reshape(crossed.shape + (1,) * (new.ndim - 1)), new, old)
+
+        state = jax.tree.map(keep_crossed, evaluated, state)
+        final = {k: v[:, None] for k, v in {**final, "active": crossed}.items()}
+        return state, metrics, final, progress
+
+    return jax.jit(drive_all, donate_argnums=0)
 
 
 # --- signals, progress --------------------------------------------------------------------------
@@ -542,9 +574,9 @@ class Runner:
 
     def _loop(self, step, stop: StopRequest, progress: Progress) -> int:
         while not self.done and stop.signum is None:
-            self.state, metrics, prog = step(self.state, self.budget)
-            metrics, prog = jax.device_get((metrics, prog))  # leaves [len(active), chunk]
-            rows = self._rows(metrics)
+            self.state, metrics, final, prog = step(self.state, self.budget)
+            metrics, final, prog = jax.device_get((metrics, final, prog))  # [len(active), chunk]
+            rows = self._rows(metrics) + self._rows(final)  # final: after the seed's last row
             if self.logger is None:
                 self.columns = order_columns(list(rows[0]))
                 self.logger = self._make_logger()
@@ -602,7 +634,7 @@ class Runner:
         """One row per generation and active seed, generation-major."""
         wall = round(self.wall_time, 3)
         rows = []
-        for j in range(self.options.chunk):
+        for j in range(metrics["active"].shape[1]):
             for i, index in enumerate(self.active):
                 if metrics["active"][i, j]:
                     seed = self.seeds[index]

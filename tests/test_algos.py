@@ -62,7 +62,8 @@ def run(request):
 
 
 def rows(metrics, seed, name):
-    return metrics[name][seed][metrics["valid"][seed]]
+    """A column over one seed's generations (the final evaluation's row left out)."""
+    return metrics[name][seed][metrics["valid"][seed] & ~metrics["final_eval"][seed]]
 
 
 def _eval_schedule(config, before):
@@ -116,6 +117,14 @@ def test_trainer_contract(run):
         assert (steps == config.episodes_per_generation * config.episode_length).all()
         assert (rows(m, seed, "nonfinite") == 0).all()
         assert np.isfinite(rows(m, seed, "eval_return")).all()
+        # Then the final policy's evaluation, uncounted, at the final step count.
+        last = np.flatnonzero(m["valid"][seed])[-1]
+        assert m["final_eval"][seed][last] and m["final_eval"][seed].sum() == 1
+        assert m["generation"][seed][last] == num_rows and m["nonfinite"][seed][last] == 0
+        assert m["env_steps"][seed][last] == m["eval_env_steps"][seed][last] == env_steps[-1]
+        assert np.isfinite(m["eval_return"][seed][last])
+        if "evaluated" in m:
+            assert m["evaluated"][seed][last]
     if config.uses_critic:  # every counted transition is stored
         stored = np.minimum(np.asarray(state.total_steps), config.buffer_size)
         np.testing.assert_array_equal(np.asarray(state.replay.size), stored)
@@ -198,8 +207,9 @@ def test_variants_run(algo):
     key = jax.random.key(1)
     state, m = compile_fast(make_train(config), key)(key)
     m = jax.tree.map(np.asarray, m)
-    valid = m["valid"]
-    assert (m["nonfinite"][valid] == 0).all() and np.isfinite(m["eval_return"][valid]).all()
+    rows_run = m["valid"]  # the generations and the final evaluation
+    assert (m["nonfinite"][rows_run] == 0).all() and np.isfinite(m["eval_return"][rows_run]).all()
+    valid = m["valid"] & ~m["final_eval"]  # the generations
     # Reused individuals are neither counted nor stored; the noisy episodes are both.
     simulated = config.pop_size - m["num_reused"][valid]
     noisy = config.num_learners if config.action_noise else 0

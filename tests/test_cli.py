@@ -68,11 +68,19 @@ def test_a_run_leaves_its_config_metrics_checkpoints_policy_and_logs(run):
     ]
     for column in ("fitness_mean", "fitness_max", "critic_loss", "actor_loss", "var_mean", "damp"):
         assert column in rows[0]
-    for seed in ("0", "1"):
-        mine = [r for r in rows if r["seed"] == seed]
+    info = json.loads((run_dir / "policy" / "policy.json").read_text())
+    for i, seed in enumerate(("0", "1")):
+        mine = [r for r in rows if r["seed"] == seed and r["final_eval"] == "0"]
         steps = [int(r["env_steps"]) for r in mine]
         assert [int(r["generation"]) for r in mine] == list(range(1, len(mine) + 1))
         assert steps == sorted(steps) and steps[-1] >= TOTAL_STEPS > steps[-2]  # own crossing
+        # The seed's last row: the final mean's evaluation, uncounted, at the final step count;
+        # its return is the one policy.json reports for the saved policy (that mean).
+        final = [r for r in rows if r["seed"] == seed][-1]
+        assert final["final_eval"] == "1" and int(final["generation"]) == len(mine)
+        assert int(final["env_steps"]) == int(final["eval_env_steps"]) == steps[-1]
+        assert final["fitness_mean"] == "nan" and final["nonfinite"] == "0"
+        assert float(final["eval_return"]) == pytest.approx(info["mean_actor_return"][i])
 
     from cemrl_jax.checkpoint import Checkpointer
 

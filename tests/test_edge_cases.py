@@ -87,6 +87,7 @@ def test_every_episode_ending_at_its_first_step():
     assert config.generation_bound == 6
     state, metrics = jax.jit(make_train(config))(jax.random.key(0))
     metrics = jax.tree.map(np.asarray, metrics)
-    np.testing.assert_array_equal(metrics["valid"], [True] * 5 + [False])
+    np.testing.assert_array_equal(metrics["valid"], [True] * 6 + [False])  # + final evaluation
+    np.testing.assert_array_equal(metrics["final_eval"], [False] * 5 + [True, False])
     np.testing.assert_array_equal(metrics["env_steps"][:5], [10, 20, 30, 40, 50])
     assert int(state.total_steps) == 50 and int(state.generation) == 5

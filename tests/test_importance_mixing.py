@@ -149,7 +149,7 @@ def cem_mixing_run():
 
 def test_cem_counts_only_simulated_individuals(cem_mixing_run):
     config, m = cem_mixing_run
-    valid = m["valid"]
+    valid = m["valid"] & ~m["final_eval"]  # the generations
     steps = np.diff(np.concatenate([[0], m["env_steps"][valid]]))
     simulated = config.pop_size - m["num_reused"][valid]
     # `toy` never terminates: every simulated episode lasts episode_length steps.

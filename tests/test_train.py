@@ -34,11 +34,12 @@ COUNT_SEEDS = jax.random.split(jax.random.key(7), 2)
 
 
 def valid_rows(metrics, seed=None):
-    """NumPy metrics restricted to the generations that ran (of one seed if vmapped)."""
+    """NumPy metrics restricted to the generations that ran (of one seed if vmapped); the final
+    evaluation's row is left out (test_the_last_row_evaluates_the_final_mean)."""
     metrics = jax.tree.map(np.asarray, metrics)
     if seed is not None:
         metrics = jax.tree.map(lambda x: x[seed], metrics)
-    valid = metrics["valid"]
+    valid = metrics["valid"] & ~metrics["final_eval"]
     return {k: v[valid] for k, v in metrics.items()}
 
 
@@ -110,11 +111,13 @@ def test_metrics_rows_are_exactly_the_generations_run(learn_runs, count_runs):
     ] + runs:
         m = jax.tree.map(np.asarray, m)
         num = int(final_state.generation)
-        np.testing.assert_array_equal(m["valid"], np.arange(len(m["valid"])) < num)
-        np.testing.assert_array_equal(m["generation"][:num], np.arange(1, num + 1))
+        rows = np.arange(len(m["valid"]))
+        np.testing.assert_array_equal(m["valid"], rows <= num)  # and the final evaluation's
+        np.testing.assert_array_equal(m["final_eval"], rows == num)
+        np.testing.assert_array_equal(m["generation"][: num + 1], [*range(1, num + 1), num])
         for name, column in m.items():  # rows never reached stay zero
-            assert not np.any(column[num:]), name
-        assert m["env_steps"][num - 1] == int(final_state.total_steps)
+            assert not np.any(column[num + 1 :]), name
+        assert m["env_steps"][num - 1] == m["env_steps"][num] == int(final_state.total_steps)
 
 
 def test_toy_generations_count_every_step(learn_runs):
@@ -180,8 +183,10 @@ def test_vmap_over_seeds_equals_single_runs(count_runs):
     for (state, metrics), (single_state, single_metrics) in zip(runs, singles, strict=True):
         num = int(single_state.generation)
         assert int(state.generation) == num == len(single_metrics["generation"])
-        assert set(metrics) == set(single_metrics) | {"valid"}
-        rows = {k: np.asarray(v)[:num] for k, v in metrics.items() if k != "valid"}
+        assert set(metrics) == set(single_metrics) | {"valid", "final_eval"}
+        rows = {
+            k: np.asarray(v)[:num] for k, v in metrics.items() if k not in ("valid", "final_eval")
+        }
         for a, b in zip(
             jax.tree.leaves((state, rows)),
             jax.tree.leaves((single_state, single_metrics)),
@@ -226,3 +231,31 @@ def test_eval_plays_the_mean_that_generated_the_population():
         np.testing.assert_allclose(float(metrics["eval_return"]), old, rtol=1e-5)
         assert float(metrics["eval_return_std"]) < 1e-5  # every evaluation episode is the same
         state = new_state
+
+
+def test_the_last_row_evaluates_the_final_mean():
+    """Once the budget is reached the final mean (after the last tell) is evaluated, uncounted:
+    the last row stands at the final step count. From a fixed start a mean's return is
+    deterministic, so it is checked against an independent rollout of that mean."""
+    config = tiny_config(env="toy_fixed_start", algo="cem", num_learners=0, sigma_init=0.1)
+    config = config.replace(total_steps=300)  # 3 generations of 100 counted steps
+    trainer = make_trainer(config)
+    state, m = jax.jit(make_train(config))(jax.random.key(0))
+    m = jax.tree.map(np.asarray, m)
+    rows = np.flatnonzero(m["valid"])
+    last, crossing = rows[-1], rows[-2]
+    assert m["final_eval"][last] and m["final_eval"].sum() == 1
+    assert m["generation"][last] == m["generation"][crossing] == int(state.generation) == 3
+    assert m["env_steps"][last] == m["eval_env_steps"][last] == int(state.total_steps) == 300
+    assert m["eval_env_steps"][crossing] == 200  # that row evaluated the mean before it
+
+    @jax.jit
+    def mean_return(params):
+        env, policy, length = trainer.env, trainer.actor.apply, config.episode_length
+        return rollout(jax.random.key(5), env, policy, params, length).episode_return
+
+    final = float(mean_return(state.cem.mean))
+    np.testing.assert_allclose(m["eval_return"][last], final, rtol=1e-5)
+    assert abs(m["eval_return"][crossing] - final) > 1e-3  # the crossing row's mean is older
+    assert m["eval_return_std"][last] < 1e-5 and m["nonfinite"][last] == 0
+    assert np.isnan(m["fitness_mean"][last])  # no population was played in that row

@@ -41,6 +41,8 @@ of `erl_sync_period`. `eval_return` is the champion's (the best individual of th
 generation, as evaluated; the initial individual 0 in the first generation) mean return over
 `num_eval_episodes` (their "test score", over 5 episodes), logged against `eval_env_steps` = the
 counted steps before this generation. `policy_params` (what a runner deploys) is the champion.
+Once the budget is reached, the last generation's champion is evaluated the same way
+(`final_eval`, uncounted), which is their last test score: the run's last row.
 Noisy actions are clipped to [-1, 1] (their code passes them unclipped to a normalising wrapper).
 The learner's output layer starts at 0.1x the default initialisation (their `init=True`); the
 population's actors start at the default.
@@ -66,7 +68,7 @@ from cemrl_jax import guards, replay
 from cemrl_jax.algos import common, ga
 from cemrl_jax.config import Config
 from cemrl_jax.td3 import ActorState, CriticState
-from cemrl_jax.train import Trainer
+from cemrl_jax.train import FINAL_EVAL_STREAM, Trainer
 
 Params = Any
 
@@ -199,6 +201,21 @@ def make_trainer(config: Config) -> Trainer:
             td3, config, key, state.critic, state.learner, state.target_actor, buffer, num_steps, 1
         )
 
+    def final_eval(state: ERLState) -> tuple[ERLState, dict[str, jax.Array]]:
+        """The last generation's champion (what is deployed), `num_eval_episodes` episodes."""
+        key = jax.random.fold_in(state.key, FINAL_EVAL_STREAM)
+        params = common.broadcast(state.champion, num_eval)
+        noise = jnp.zeros((num_eval, length, action_size))
+        episodes = common.play(key, env, actor, length, params, noise)
+        returns = episodes.episode_return
+        named = {"eval_return": returns, "physics_overflow": episodes.physics_overflow}
+        return state, {
+            "eval_return": returns.mean(),
+            "eval_return_std": returns.std(),
+            "learner_outcome": jnp.int32(-1),
+            "nonfinite": guards.nonfinite_mask(named),
+        }
+
     def step(state: ERLState) -> tuple[ERLState, dict[str, jax.Array]]:
         key, key_play, key_evolve, key_learn = jax.random.split(state.key, 4)
         stored, evaluation, ou_state = play(key_play, state)
@@ -269,4 +286,4 @@ def make_trainer(config: Config) -> Trainer:
         )
         return new_state, metrics
 
-    return Trainer(init=init, step=step, env=env, actor=actor, obs_size=obs_size)
+    return Trainer(init, step, env, actor, obs_size, final_eval)

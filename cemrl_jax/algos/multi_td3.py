@@ -34,7 +34,9 @@ its exploration episode. Every row logs the latest evaluation: `eval_return` (th
 actors of each actor's mean return, the reference's "average_score"), `eval_return_best` (the
 best actor's, "best_score"), `eval_env_steps` (the counted steps before the round that evaluated)
 and `evaluated` (this round did). `policy_params`, what a runner saves, is the best actor of the
-latest evaluation. `eval_every=0` evaluates every round.
+latest evaluation. `eval_every=0` evaluates every round. Once the budget is reached, every actor
+as the last round's training left it is evaluated once more (`final_eval`, uncounted; the best
+becomes `policy_params`): the run's last row.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ from cemrl_jax import guards, replay
 from cemrl_jax.algos import common
 from cemrl_jax.config import Config
 from cemrl_jax.td3 import ActorState, CriticState
-from cemrl_jax.train import Trainer
+from cemrl_jax.train import FINAL_EVAL_STREAM, Trainer
 
 Params = Any
 
@@ -114,6 +116,30 @@ def make_trainer(config: Config) -> Trainer:
         active = jnp.concatenate([jnp.ones((num,), bool), jnp.full((num * num_eval,), evaluate)])
         episodes = common.play(key_play, env, actor, length, batch_params, noise, random, active)
         return common.take(episodes, slice(0, num)), common.take(episodes, slice(num, None))
+
+    def final_eval(state: MultiTD3State) -> tuple[MultiTD3State, dict[str, jax.Array]]:
+        """Every actor as training left it, `num_eval_episodes` episodes each; the best one
+        becomes `policy_params` and this is the latest evaluation."""
+        key = jax.random.fold_in(state.key, FINAL_EVAL_STREAM)
+        params = jax.tree.map(lambda x: jnp.repeat(x, num_eval, 0), state.actors.params)
+        noise = jnp.zeros((num * num_eval, length, action_size))
+        episodes = common.play(key, env, actor, length, params, noise)
+        returns = episodes.episode_return.reshape(num, num_eval)
+        best = jnp.argmax(returns.mean(axis=1))
+        state = state.replace(
+            policy_params=common.take(state.actors.params, best),
+            eval_returns=returns,
+            eval_steps=state.total_steps,
+            next_eval=(state.total_steps + config.eval_every).astype(jnp.int32),
+        )
+        named = {"eval_return": returns, "physics_overflow": episodes.physics_overflow}
+        return state, {
+            "evaluated": jnp.bool_(True),
+            "eval_return": returns.mean(),
+            "eval_return_std": returns.std(),
+            "eval_return_best": returns.mean(axis=1).max(),
+            "nonfinite": guards.nonfinite_mask(named),
+        }
 
     def step(state: MultiTD3State) -> tuple[MultiTD3State, dict[str, jax.Array]]:
         key, key_play, key_train = jax.random.split(state.key, 3)
@@ -184,4 +210,4 @@ def make_trainer(config: Config) -> Trainer:
         )
         return new_state, metrics
 
-    return Trainer(init=init, step=step, env=env, actor=actor, obs_size=obs_size)
+    return Trainer(init, step, env, actor, obs_size, final_eval)
