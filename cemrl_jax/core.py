@@ -6,6 +6,7 @@
 - `setup` and `play`: an algorithm's environment, networks and TD3 steps, and its episodes of
   a generation as one vmapped batch (deterministic, noisy or uniformly random, some inactive);
 - `metrics_header`: the columns every algorithm logs first, the same way;
+- `final_evaluation`: the run's last row, the final policy evaluated once the budget is reached;
 - `within_budget` / `step_within_budget` / `make_train`: the one budget rule (a seed runs while
   its counted steps are below `total_steps`; the generation that crosses it completes; a seed
   past it is frozen), used by `make_train` and by the runner's driver alike.
@@ -45,6 +46,10 @@ class Trainer(NamedTuple):
     env: Env
     actor: Actor
     obs_size: int  # env's observation size (traced once here: Brax's property runs reset)
+    # (state) -> (state, Metrics): the policy the state deploys, evaluated once the budget is
+    # reached (neither counted nor stored); `final_evaluation` makes it the last row.
+    # None: the last row is the crossing generation's.
+    final_eval: Any = None
 
 
 # --- pytrees of parameters ---------------------------------------------------------------------
@@ -181,6 +186,41 @@ def metrics_header(state, eval_env_steps: jax.Array, eval_returns: jax.Array) ->
     }
 
 
+# fold_in data of the final evaluation's key: its own stream, far from split's counters.
+FINAL_EVAL_STREAM = 0x7FFF_FFFF
+
+
+def final_evaluation(trainer: Trainer, state, row_shapes: dict) -> tuple[Any, Metrics]:
+    """The run's last row: `trainer.final_eval(state)` once the budget is reached.
+
+    The row has every column of a generation's row (`row_shapes`, so that it stacks with them):
+    what the evaluation measured; `generation` and `env_steps` as after the last generation;
+    `eval_env_steps` = `env_steps`, since the policy evaluated is the final one; `final_eval`
+    True. Every other column was not measured in this row: NaN (floats), 0 or False.
+    """
+    state, measured = trainer.final_eval(state)
+    unknown = sorted(set(measured) - set(row_shapes))
+    if unknown:
+        raise ValueError(f"final_eval measured {unknown}, which a generation's row lacks")
+
+    def unmeasured(s):
+        if jnp.issubdtype(s.dtype, jnp.inexact):
+            return jnp.full(s.shape, jnp.nan, s.dtype)
+        return jnp.zeros(s.shape, s.dtype)
+
+    row = {name: unmeasured(s) for name, s in row_shapes.items()}
+    counters = {
+        "generation": state.generation,
+        "env_steps": state.total_steps,
+        "eval_env_steps": state.total_steps,
+    }
+    for name, value in {**counters, **measured}.items():
+        if name in row:
+            row[name] = jnp.asarray(value, row[name].dtype).reshape(row[name].shape)
+    row["final_eval"] = jnp.bool_(True)
+    return state, row
+
+
 # --- the budget ---------------------------------------------------------------------------------
 
 
@@ -204,29 +244,44 @@ def step_within_budget(step, state, budget) -> tuple[Any, Metrics, jax.Array]:
 def make_train(config: Config, trainer: Trainer):
     """`train(key) -> (final_state, metrics)`: `trainer` until `config.total_steps` counted steps.
 
-    `metrics` holds one row per generation, every leaf `[config.generation_bound]`; rows where
-    `metrics["valid"]` is false were never reached. Works under `jax.jit(jax.vmap(train))(keys)`.
+    `metrics` holds one row per generation and, once the budget is reached, the final
+    evaluation's row (`final_evaluation`: `final_eval` True, right after the last generation's),
+    every leaf `[config.generation_bound + 1]`; rows where `metrics["valid"]` is false were never
+    reached. Works under `jax.jit(jax.vmap(train))(keys)`.
     """
-    num_rows = config.generation_bound
+    max_generations = config.generation_bound
+    num_rows = max_generations + 1
 
     def train(key: jax.Array):
         state = trainer.init(key)
         row_shapes = jax.eval_shape(trainer.step, state)[1]
         log = jax.tree.map(lambda s: jnp.zeros((num_rows, *s.shape), s.dtype), row_shapes)
         log["valid"] = jnp.zeros((num_rows,), bool)
+        log["final_eval"] = jnp.zeros((num_rows,), bool)
 
         def running(carry):
             state, _ = carry
-            return within_budget(state, config.total_steps) & (state.generation < num_rows)
+            return within_budget(state, config.total_steps) & (state.generation < max_generations)
+
+        def write(log, row, metrics):
+            metrics = {**metrics, "valid": jnp.bool_(True)}
+            return jax.tree.map(lambda column, x: column.at[row].set(x), log, metrics)
 
         def generation(carry):
             state, log = carry
             row = state.generation
             state, metrics = trainer.step(state)
-            metrics = {**metrics, "valid": jnp.bool_(True)}
-            log = jax.tree.map(lambda column, x: column.at[row].set(x), log, metrics)
+            return state, write(log, row, {**metrics, "final_eval": jnp.bool_(False)})
+
+        state, log = jax.lax.while_loop(running, generation, (state, log))
+        if trainer.final_eval is None:
             return state, log
 
-        return jax.lax.while_loop(running, generation, (state, log))
+        # Evaluated, then kept only if the budget was reached (not a `lax.cond`: under vmap it
+        # would run both branches anyway, and MuJoCo Warp's batching fails inside one).
+        reached = ~within_budget(state, config.total_steps)
+        evaluated, row = final_evaluation(trainer, state, row_shapes)
+        new = (evaluated, write(log, state.generation, row))
+        return jax.tree.map(lambda a, b: jnp.where(reached, a, b), new, (state, log))
 
     return train

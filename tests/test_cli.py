@@ -16,7 +16,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import pytest
 import yaml
-from conftest import CLI_TINY_ARGS
+from conftest import CLI_TINY_ARGS, compose
 
 from cemrl_jax import Config
 
@@ -68,11 +68,19 @@ def test_a_run_leaves_its_config_metrics_checkpoints_policy_and_logs(run):
     ]
     for column in ("fitness_mean", "fitness_max", "critic_loss", "actor_loss", "var_mean", "damp"):
         assert column in rows[0]
-    for seed in ("0", "1"):
-        mine = [r for r in rows if r["seed"] == seed]
+    info = json.loads((run_dir / "policy" / "policy.json").read_text())
+    for i, seed in enumerate(("0", "1")):
+        mine = [r for r in rows if r["seed"] == seed and r["final_eval"] == "0"]
         steps = [int(r["env_steps"]) for r in mine]
         assert [int(r["generation"]) for r in mine] == list(range(1, len(mine) + 1))
         assert steps == sorted(steps) and steps[-1] >= TOTAL_STEPS > steps[-2]  # own crossing
+        # The seed's last row: the final mean's evaluation, uncounted, at the final step count;
+        # its return is the one policy.json reports for the saved policy (that mean).
+        final = [r for r in rows if r["seed"] == seed][-1]
+        assert final["final_eval"] == "1" and int(final["generation"]) == len(mine)
+        assert int(final["env_steps"]) == int(final["eval_env_steps"]) == steps[-1]
+        assert final["fitness_mean"] == "nan" and final["nonfinite"] == "0"
+        assert float(final["eval_return"]) == pytest.approx(info["mean_actor_return"][i])
 
     from cemrl_jax.checkpoint import Checkpointer
 
@@ -298,3 +306,34 @@ def test_evaluate_names_a_toy_task_s_physics_and_refuses_bad_arguments(run, tmp_
         assert exit_info.value.code == 2
         err = capsys.readouterr().err
         assert err.startswith(message) and err.count("\n") == 1, err
+
+
+def test_pop_size_alone_sets_half_as_many_elites_from_the_command_line():
+    assert compose("env=toy", "pop_size=20").num_elites == 10
+    assert compose("env=toy", "pop_size=20", "num_elites=4").num_elites == 4
+    assert compose("env=toy").num_elites == 5
+
+
+# Khadka & Tumer's run_erl.py, Parameters: (elite_fraction, synch_period, num_evals) per task.
+RUN_ERL = {
+    "hopper": (0.3, 1, 5),
+    "ant": (0.3, 1, 1),
+    "walker2d": (0.2, 10, 3),
+    "reacher": (0.2, 10, 5),
+    "halfcheetah": (0.1, 10, 1),
+    "swimmer": (0.1, 10, 1),
+}
+
+
+@pytest.mark.parametrize("env", sorted(RUN_ERL))
+def test_erl_takes_the_authors_settings_for_each_environment(env):
+    config = compose(f"env={env}", "algo=erl")
+    got = (config.erl_elite_fraction, config.erl_sync_period, config.erl_num_evals)
+    assert got == RUN_ERL[env]
+    assert (config.actor_hidden, config.actor_lr, config.batch_size) == ((128, 128), 5e-5, 128)
+
+
+def test_erl_environment_settings_leave_other_algorithms_and_overrides_alone():
+    assert compose("env=hopper", "algo=erl", "erl_num_evals=2").erl_num_evals == 2
+    other = compose("env=hopper", "algo=cem_td3")
+    assert (other.erl_elite_fraction, other.erl_sync_period, other.erl_num_evals) == (0.1, 10, 1)

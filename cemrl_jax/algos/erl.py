@@ -17,14 +17,18 @@ One `step` is one generation of their `Agent.train()` (run_erl.py):
 
 Defaults and where they come from (ShawK91/Evolutionary-Reinforcement-Learning, run_erl.py and
 core/mod_neuro_evo.py at the NeurIPS'18 code; the paper's Table of hyper-parameters):
-  pop_size 10; erl_elite_fraction 0.1 (their 0.2 on Walker2d/Reacher, 0.3 on Hopper/Ant);
-  tournament size 3; erl_crossover_prob 0.0 (selected pairs; unselected pairs always cross);
-  erl_mutation_prob 0.9; erl_mutation_frac 0.1; erl_super_mutation_prob 0.05,
-  erl_super_mutation_std 10; erl_reset_prob 0.05 (reset w <- N(0, 1)); erl_sync_period 10 (their
-  1 on Hopper/Ant); erl_num_evals 1 (their 5 on Hopper/Reacher, 3 on Walker2d); learning starts
-  at > 5 x batch_size transitions; OU noise theta 0.15, sigma 0.2, scale 0.3, never reset between
-  episodes (their OUNoise). erl_mutation_std 0.1 is the paper's "mutation strength"; the code file
-  we read has 0.05 (unsure which produced the published curves).
+  pop_size 10; erl_elite_fraction 0.1; tournament size 3; erl_crossover_prob 0.0 (selected pairs;
+  unselected pairs always cross); erl_mutation_prob 0.9; erl_mutation_frac 0.1;
+  erl_super_mutation_prob 0.05, erl_super_mutation_std 10; erl_reset_prob 0.05 (reset
+  w <- N(0, 1)); erl_sync_period 10; erl_num_evals 1; learning starts at > 5 x batch_size
+  transitions; OU noise theta 0.15, sigma 0.2, scale 0.3, never reset between episodes (their
+  OUNoise). erl_mutation_std 0.1 is the released code's `mut_strength = 0.1` (mutate_inplace),
+  the paper's "mutation strength".
+  run_erl.py sets three of these per task, and so do the presets
+  experiments/conf/algo_env/erl_<env>.yaml (`env=hopper algo=erl`): elite fraction 0.3 on
+  Hopper/Ant and 0.2 on Walker2d/Reacher; synchronisation every generation on Hopper/Ant; 5
+  episodes per fitness on Hopper/Reacher and 3 on Walker2d. Its per-task frame budgets (2M to 8M)
+  are not taken: every algorithm here runs `total_steps` counted steps.
 Their DDPG differs from CEM-RL's defaults: actor 128-128 tanh with LayerNorm, actor lr 5e-5,
 critic lr 5e-4, tau 1e-3, batch 128, critic gradient norm clipped at 10, and an ELU critic that
 embeds state and action separately. `DEFAULTS`, the spec's defaults, sets the ones our shared
@@ -37,6 +41,8 @@ of `erl_sync_period`. `eval_return` is the champion's (the best individual of th
 generation, as evaluated; the initial individual 0 in the first generation) mean return over
 `num_eval_episodes` (their "test score", over 5 episodes), logged against `eval_env_steps` = the
 counted steps before this generation. `policy_params` (what a runner deploys) is the champion.
+Once the budget is reached, the last generation's champion is evaluated the same way
+(`final_eval`, uncounted), which is their last test score: the run's last row.
 Noisy actions are clipped to [-1, 1] (their code passes them unclipped to a normalising wrapper).
 The learner's output layer starts at 0.1x the default initialisation (their `init=True`); the
 population's actors start at the default.
@@ -61,7 +67,7 @@ from flax import struct
 from cemrl_jax import core, guards, replay
 from cemrl_jax.algos import AlgoSpec, common, ga, register
 from cemrl_jax.config import Config
-from cemrl_jax.core import Trainer
+from cemrl_jax.core import FINAL_EVAL_STREAM, Trainer
 from cemrl_jax.td3 import ActorState, CriticState
 
 Params = Any
@@ -196,6 +202,21 @@ def make_trainer(config: Config) -> Trainer:
             td3, config, key, state.critic, state.learner, state.target_actor, buffer, num_steps, 1
         )
 
+    def final_eval(state: ERLState) -> tuple[ERLState, dict[str, jax.Array]]:
+        """The last generation's champion (what is deployed), `num_eval_episodes` episodes."""
+        key = jax.random.fold_in(state.key, FINAL_EVAL_STREAM)
+        params = core.broadcast(state.champion, num_eval)
+        noise = jnp.zeros((num_eval, length, action_size))
+        episodes = core.play(key, env, actor, length, params, noise)
+        returns = episodes.episode_return
+        named = {"eval_return": returns, "physics_overflow": episodes.physics_overflow}
+        return state, {
+            "eval_return": returns.mean(),
+            "eval_return_std": returns.std(),
+            "learner_outcome": jnp.int32(-1),
+            "nonfinite": guards.nonfinite_mask(named),
+        }
+
     def step(state: ERLState) -> tuple[ERLState, dict[str, jax.Array]]:
         key, key_play, key_evolve, key_learn = jax.random.split(state.key, 4)
         stored, evaluation, ou_state = play(key_play, state)
@@ -262,7 +283,7 @@ def make_trainer(config: Config) -> Trainer:
         )
         return new_state, metrics
 
-    return Trainer(init=init, step=step, env=env, actor=actor, obs_size=obs_size)
+    return Trainer(init, step, env, actor, obs_size, final_eval)
 
 
 def _check(config: Config) -> None:
