@@ -101,7 +101,8 @@ def saved_run(run_dir: str, expected: dict) -> bool:
     compared.
     """
     from cemrl_jax.checkpoint import Checkpointer
-    from experiments.runner import config_changes, read_run_config
+    from experiments.checkpoints import read_run_config
+    from experiments.resume import config_changes
 
     checkpoints = os.path.join(run_dir, "checkpoints")
     if not os.path.isdir(checkpoints) or not os.listdir(checkpoints):

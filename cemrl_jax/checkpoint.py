@@ -1,4 +1,4 @@
-"""Checkpoints of a whole training state (orbax), and the trained policy (flax msgpack + JSON).
+"""Checkpoints of a whole training state (orbax); the trained policy is `cemrl_jax.policy`'s.
 
 A checkpoint is one orbax step directory `<directory>/<generation>/` with two items:
   arrays  every array leaf of the state, in `jax.tree` order, plus any extra arrays (the runner
@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -270,69 +269,3 @@ class Checkpointer:
 
     def close(self) -> None:
         self._manager.close()
-
-
-# --- the trained policy -----------------------------------------------------------------------
-
-POLICY_INFO = "policy.json"
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Writes `data` to `path` so that a reader sees the old file or the new one, never a part."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def save_policy(
-    directory: str | os.PathLike, params_by_seed: dict[int, PyTree], info: dict
-) -> None:
-    """Writes `seed<k>.msgpack` (flax serialization of the actor's parameters) per seed and
-    `policy.json` (`info`: environment, backend, obs/action sizes, architecture, ...)."""
-    from flax import serialization
-
-    directory = Path(directory)
-    for seed, params in params_by_seed.items():
-        host = jax.tree.map(np.asarray, jax.device_get(params))
-        _atomic_write(directory / f"seed{seed}.msgpack", serialization.msgpack_serialize(host))
-    info = {**info, "seeds": sorted(int(s) for s in params_by_seed)}
-    _atomic_write(directory / POLICY_INFO, (json.dumps(info, indent=2) + "\n").encode())
-
-
-def load_policy(
-    directory: str | os.PathLike,
-    seed: int | None = None,
-    obs_size: int | None = None,
-    action_size: int | None = None,
-) -> tuple[PyTree, dict]:
-    """Reads a policy written by `save_policy`: `(actor params, info)`.
-
-    With `obs_size`/`action_size` (those of the environment it will act in), raises ValueError
-    if the policy was trained for other sizes.
-    """
-    from flax import serialization
-
-    directory = Path(directory)
-    info_path = directory / POLICY_INFO
-    if not info_path.exists():
-        raise ValueError(f"no policy in {directory} ({POLICY_INFO} is missing)")
-    info = json.loads(info_path.read_text())
-    for name, size in (("obs_size", obs_size), ("action_size", action_size)):
-        if size is not None and size != info[name]:
-            raise ValueError(
-                f"the policy in {directory} was trained on env={info['env']!r} with "
-                f"obs_size={info['obs_size']}, action_size={info['action_size']}; this "
-                f"environment has {name}={size}"
-            )
-    seeds = info["seeds"]
-    seed = seeds[0] if seed is None else seed
-    if seed not in seeds:
-        raise ValueError(f"no policy for seed={seed} in {directory}; seeds: {seeds}")
-    params = serialization.msgpack_restore((directory / f"seed{seed}.msgpack").read_bytes())
-    return params, info

@@ -73,8 +73,8 @@ def help_text() -> str:
     from omegaconf import OmegaConf
 
     from cemrl_jax.config import Config
+    from experiments.driver import RunOptions
     from experiments.run import CONF_DIR, _register_hydra, group_options
-    from experiments.runner import RunOptions
 
     _register_hydra()  # the `cemrl_config` node
 

@@ -27,12 +27,13 @@ with contextlib.redirect_stdout(io.StringIO()):  # mujoco prints "Failed to impo
     import jax.numpy as jnp
     import numpy as np
 
-    from cemrl_jax.checkpoint import load_policy
     from cemrl_jax.envs import TOY_ENVS, make_env, observation_size
     from cemrl_jax.networks import Actor
+    from cemrl_jax.policy import load_policy, read_info
     from cemrl_jax.rollout import rollout
+    from experiments.checkpoints import POLICY_DIR
+    from experiments.progress import quiet_libraries
     from experiments.rundir import EXIT_IO, FileSystemError, doing
-    from experiments.runner import quiet_libraries
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -110,10 +111,8 @@ def _plot_toy(episodes, path: Path, radius: float | None) -> None:
 
 
 def evaluate(args: argparse.Namespace) -> int:
-    policy_dir = args.run_dir / "policy"
-    if not (policy_dir / "policy.json").is_file():
-        raise ValueError(f"no policy in {args.run_dir} (expected {policy_dir}/policy.json)")
-    info = json.loads((policy_dir / "policy.json").read_text())
+    policy_dir = args.run_dir / POLICY_DIR
+    info = read_info(policy_dir)
     env_name = args.env or info["env"]
     backend = args.backend or info["backend"]
     episode_length = info["episode_length"] if args.episode_length is None else args.episode_length
@@ -127,17 +126,9 @@ def evaluate(args: argparse.Namespace) -> int:
     env = make_env(  # the physics the policy was trained on
         env_name, backend, info.get("solver_iterations", 0), info.get("solver_ls_iterations", 0)
     )
-    params, info = load_policy(policy_dir, args.seed, observation_size(env), env.action_size)
-    seed = info["seeds"][0] if args.seed is None else args.seed
-    spec = info["actor"]
-    actor = Actor(
-        action_size=info["action_size"],
-        hidden=tuple(spec["hidden"]),
-        activation=spec["activation"],
-        layer_norm=spec["layer_norm"],
-        max_action=spec["max_action"],
+    actor, params, seed, info = load_policy(
+        policy_dir, args.seed, observation_size(env), env.action_size
     )
-    params = jax.tree.map(jnp.asarray, params)
     keys = jax.vmap(jax.random.key)(jnp.arange(args.key, args.key + args.episodes))
     play = jax.jit(jax.vmap(lambda k: rollout(k, env, actor.apply, params, episode_length)))
     episodes = jax.device_get(play(keys))

@@ -8,7 +8,8 @@ reads but does not fit the config stops the resume, naming the changed keys and 
 differ: only then is the config blamed.
 
 `check_fixed_keys` refuses a change, on resume, of a key that the saved state cannot absorb even
-where the state's shapes do not show it (the population's size and make-up, the task).
+where the state's shapes do not show it (the population's size and make-up, the task);
+`restore_run` puts both together for a run: its seeds and fixed keys checked, its changes named.
 """
 
 from __future__ import annotations
@@ -45,18 +46,43 @@ def _norm(value):
     return list(value) if isinstance(value, tuple | list) else value
 
 
+def config_changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """`"key old -> new"` for every key of `new` that `old` holds with another value."""
+    return [
+        f"{k} {_norm(old[k])!r} -> {_norm(v)!r}"
+        for k, v in new.items()
+        if k in old and _norm(old[k]) != _norm(v)
+    ]
+
+
 def check_fixed_keys(saved: dict[str, Any], new: dict[str, Any]) -> None:
     """ValueError naming every FIXED_ON_RESUME key whose value differs from the saved run's."""
-    changed = [
-        f"{k} {_norm(saved[k])!r} -> {_norm(new[k])!r}"
-        for k in FIXED_ON_RESUME
-        if k in saved and k in new and _norm(saved[k]) != _norm(new[k])
-    ]
+    changed = config_changes(saved, {k: new[k] for k in FIXED_ON_RESUME if k in new})
     if changed:
         raise ValueError(
             f"resume= continues the saved run, which cannot change {', '.join(changed)} "
             "(the population and the task are part of what was trained); start a new run instead"
         )
+
+
+def restore_run(
+    run_dir: Path, checkpointer: Checkpointer, abstract, config: dict[str, Any], seeds: list[int]
+) -> tuple[Restored, list[str]]:
+    """The newest checkpoint of `run_dir` that this run (`config`, as a dict, and `seeds`) can
+    continue, and the config's changes from the saved one ("key old -> new")."""
+    if checkpointer.latest() is None:
+        raise ValueError(f"resume={run_dir}: no complete checkpoint in {checkpointer.directory}")
+
+    def check_meta(saved):
+        check_fixed_keys(saved["config"], config)
+        if saved["seeds"] != seeds:
+            raise ValueError(f"cannot resume: the run trains seeds {saved['seeds']}, not {seeds}")
+
+    def changes_from(saved):
+        return config_changes(saved["config"], config)
+
+    restored = restore_newest_intact(checkpointer, abstract, check_meta, changes_from)
+    return restored, changes_from(restored.meta)
 
 
 def restore_newest_intact(

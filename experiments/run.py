@@ -33,14 +33,11 @@ with contextlib.redirect_stdout(io.StringIO()):  # mujoco prints "Failed to impo
 from cemrl_jax import algos  # noqa: E402
 from cemrl_jax.config import Config  # noqa: E402
 from experiments import rundir  # noqa: E402
+from experiments.checkpoints import read_run_config  # noqa: E402
 from experiments.checks import check_useful  # noqa: E402
-from experiments.runner import (  # noqa: E402
-    EXIT_USAGE,
-    Runner,
-    RunOptions,
-    quiet_libraries,
-    read_run_config,
-)
+from experiments.driver import RunOptions  # noqa: E402
+from experiments.progress import quiet_libraries  # noqa: E402
+from experiments.runner import EXIT_USAGE, Runner  # noqa: E402
 
 CONFIG_KEYS = tuple(f.name for f in dataclasses.fields(Config))
 RUNNER_KEYS = tuple(f.name for f in dataclasses.fields(RunOptions))

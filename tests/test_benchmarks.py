@@ -101,7 +101,7 @@ def test_every_suite_job_parses_and_names_real_fields(name):
 
     from benchmarks.suite import JOBS
     from cemrl_jax import Config
-    from experiments.runner import RunOptions
+    from experiments.driver import RunOptions
 
     module, *job_args = JOBS[name]
     args = importlib.import_module(module).make_parser().parse_args([*job_args, "--json", "x"])

@@ -1,4 +1,5 @@
-"""cemrl_jax.checkpoint: whole-state round trips, shape checks, crash safety, saved policies.
+"""cemrl_jax.checkpoint: whole-state round trips, shape checks, crash safety; cemrl_jax.policy:
+saved policies.
 
 States are built from `jax.eval_shape(init)` and filled with random values, so nothing compiles.
 """
@@ -17,7 +18,8 @@ import numpy as np
 import pytest
 
 from cemrl_jax import Config, make_trainer
-from cemrl_jax.checkpoint import Checkpointer, load_policy, save_policy
+from cemrl_jax.checkpoint import Checkpointer
+from cemrl_jax.policy import load_policy, save_policy
 
 TINY = dict(
     env="toy",
@@ -168,14 +170,19 @@ def test_sigkill_while_writing_leaves_the_previous_checkpoint(tmp_path):
 def test_policy_round_trip_and_size_checks(tmp_path):
     from cemrl_jax.networks import Actor
 
-    actor = Actor(action_size=2, hidden=(16,))
+    actor = Actor(action_size=2, hidden=(16,), activation="relu", max_action=2.0)
     params = {s: actor.init(jax.random.key(s), jnp.zeros(3)) for s in (4, 5)}
-    info = {"env": "toy", "obs_size": 3, "action_size": 2}
-    save_policy(tmp_path, params, info)
-    loaded, loaded_info = load_policy(tmp_path, seed=5, obs_size=3, action_size=2)
-    assert loaded_info["seeds"] == [4, 5]
+    save_policy(tmp_path, actor, params, obs_size=3, info={"env": "toy"})
+    loaded_actor, loaded, seed, loaded_info = load_policy(
+        tmp_path, seed=5, obs_size=3, action_size=2
+    )
+    assert loaded_info["seeds"] == [4, 5] and seed == 5
     assert_same(jax.tree.map(jnp.asarray, loaded), params[5])
+    assert loaded_actor == actor  # rebuilt from policy.json
+    obs = jnp.ones(3)
+    np.testing.assert_array_equal(loaded_actor.apply(loaded, obs), actor.apply(params[5], obs))
     assert json.loads((tmp_path / "policy.json").read_text())["env"] == "toy"
+    assert load_policy(tmp_path).seed == 4  # the first seed by default
     with pytest.raises(
         ValueError,
         match="trained on env='toy' with obs_size=3, action_size=2; "

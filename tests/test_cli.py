@@ -154,8 +154,8 @@ def test_a_bad_key_or_preset_fails_in_one_line(args, message, capsys):
 def test_every_config_field_and_runner_option_is_a_key():
     import dataclasses
 
+    from experiments.driver import RunOptions
     from experiments.run import CONF_DIR, KNOWN_KEYS
-    from experiments.runner import RunOptions
 
     runner_yaml = yaml.safe_load((CONF_DIR / "config.yaml").read_text())
     for field in dataclasses.fields(RunOptions):  # config.yaml documents the runner's defaults
@@ -164,8 +164,9 @@ def test_every_config_field_and_runner_option_is_a_key():
 
 
 def test_build_reads_floats_as_integers_and_resume_keeps_the_saved_config(tmp_path):
+    from experiments.checkpoints import write_run_config
+    from experiments.driver import RunOptions
     from experiments.run import build, deterministic_requested
-    from experiments.runner import RunOptions, write_run_config
 
     config, options, resume = build({"env": "toy", "total_steps": 2e4, "num_seeds": 3}, [])
     assert config.total_steps == 20_000 and options.num_seeds == 3 and resume is None
@@ -181,7 +182,7 @@ def test_build_reads_floats_as_integers_and_resume_keeps_the_saved_config(tmp_pa
 def test_a_nonfinite_generation_stops_without_saving_it(tmp_path, monkeypatch, caplog):
     """NaN from generation 5 on: exit 3, the message names it, checkpoints stop at 4."""
     from cemrl_jax import guards
-    from experiments import runner
+    from experiments import driver, runner
 
     real_make_trainer = runner.make_trainer
     bit = 1 << guards.QUANTITIES.index("fitness")
@@ -208,7 +209,7 @@ def test_a_nonfinite_generation_stops_without_saving_it(tmp_path, monkeypatch, c
         num_eval_episodes=1,
         total_steps=400,
     )
-    options = runner.RunOptions(checkpoint_every=2, tensorboard=False, compile_cache=None)
+    options = driver.RunOptions(checkpoint_every=2, tensorboard=False, compile_cache=None)
     with caplog.at_level("INFO"):
         assert runner.run(config, options, tmp_path / "run") == runner.EXIT_NONFINITE
     assert "non-finite values at generation 5: fitness" in caplog.text

@@ -35,9 +35,9 @@ REPO = Path(__file__).resolve().parents[1]
     ],
 )
 def test_options_that_would_do_nothing_are_refused_before_compiling(tmp_path, overrides, message):
-    from experiments import runner
+    from experiments import driver, runner
 
-    options = runner.RunOptions(tensorboard=False, compile_cache=None)
+    options = driver.RunOptions(tensorboard=False, compile_cache=None)
     with pytest.raises(ValueError, match=re.escape(message)):
         runner.run(tiny_config(**overrides), options, tmp_path / "run")
     assert not (tmp_path / "run" / "checkpoints").exists()
@@ -78,7 +78,7 @@ def test_a_sweep_checks_every_job_before_the_first_starts(tmp_path, capsys):
 
 def test_help_gives_every_key_its_default_and_meaning(capsys):
     from experiments import run as cli
-    from experiments.runner import RunOptions
+    from experiments.driver import RunOptions
 
     cli.main(["--help"])
     out = capsys.readouterr().out
@@ -97,11 +97,11 @@ def test_help_gives_every_key_its_default_and_meaning(capsys):
 
 
 def test_the_eta_waits_for_learning_and_then_uses_learning_generations(monkeypatch, caplog):
-    from experiments import runner
+    from experiments import progress as progress_module
 
     now = [0.0]
-    monkeypatch.setattr(runner.time, "monotonic", lambda: now[0])
-    progress = runner.Progress(10_000, [0], enabled=True, every_s=0, start_steps=1000)
+    monkeypatch.setattr(progress_module.time, "monotonic", lambda: now[0])
+    progress = progress_module.Progress(10_000, [0], enabled=True, every_s=0, start_steps=1000)
     with caplog.at_level("INFO"):
         for steps in range(100, 1101, 100):  # 0.01 s a generation before learning
             now[0] += 0.01
@@ -122,7 +122,7 @@ def test_mjx_s_device_notice_is_kept_out_of_the_logs(caplog):
     import mujoco
     from mujoco import mjx
 
-    from experiments.runner import quiet_libraries
+    from experiments.progress import quiet_libraries
 
     xml = '<mujoco><worldbody><body><freejoint/><geom size="0.1"/></body></worldbody></mujoco>'
     quiet_libraries()

@@ -19,7 +19,7 @@ import pytest
 from conftest import TINY
 
 from cemrl_jax import Config, algos, make_train
-from experiments.runner import read_run_config
+from experiments.checkpoints import read_run_config
 
 PLUGINS = pathlib.Path(__file__).parent / "plugins"
 sys.path.insert(0, str(PLUGINS))

@@ -147,7 +147,9 @@ def test_resume_with_other_shapes_fails_before_compiling(reference):
 
 
 def test_resuming_a_complete_run_does_nothing(tmp_path, reference, caplog):
-    from experiments.runner import RunOptions, read_run_config, run
+    from experiments.checkpoints import read_run_config
+    from experiments.driver import RunOptions
+    from experiments.runner import run
 
     run_dir = tmp_path / "done"
     shutil.copytree(reference, run_dir)

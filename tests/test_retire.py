@@ -50,9 +50,9 @@ class LogText(logging.Handler):
 
 def train(run_dir, retire, resume=False):
     """Runs CONFIG (2 seeds, a checkpoint every generation, all kept); returns the log text."""
-    from experiments import runner
+    from experiments import driver, runner
 
-    options = runner.RunOptions(
+    options = driver.RunOptions(
         num_seeds=2,
         checkpoint_every=1,
         keep_checkpoints=1000,
@@ -67,7 +67,7 @@ def train(run_dir, retire, resume=False):
     root.setLevel(logging.INFO)
     try:
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(runner, "RETIRE_REMAINING", 0.0)
+            mp.setattr(driver, "RETIRE_REMAINING", 0.0)
             assert runner.run(CONFIG, options, run_dir, resume=resume) == runner.EXIT_OK
     finally:
         root.removeHandler(handler)

@@ -108,7 +108,7 @@ SLOW_RUN = textwrap.dedent(
     import jax, jax.numpy as jnp
     from cemrl_jax import Config
     from cemrl_jax.envs import TOY_ENVS, PointEnv
-    from experiments import runner
+    from experiments import driver, runner
 
     class SlowReset(PointEnv):
         # every batch of resets sleeps SLEEP s on the host: two batches per generation
@@ -125,7 +125,7 @@ SLOW_RUN = textwrap.dedent(
     TOY_ENVS["toy_slow"] = SlowReset
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     config = Config(**CONFIG)
-    options = runner.RunOptions(checkpoint_every=1, tensorboard=False, compile_cache=None,
+    options = driver.RunOptions(checkpoint_every=1, tensorboard=False, compile_cache=None,
                                 progress=False)
     sys.exit(runner.run(config, options, sys.argv[1]))
     """
@@ -194,7 +194,7 @@ def _run_with_damage(tmp_path, monkeypatch, caplog, damage):
     """A tiny run, checkpointing every 2 generations, whose directory `damage(run_dir)` breaks
     right after generation 3 is logged. Returns (status, run_dir, digest of checkpoint 2)."""
     from cemrl_jax.logger import MetricsLogger
-    from experiments import runner
+    from experiments import driver, runner
 
     run_dir = tmp_path / "run"
     real_log, seen = MetricsLogger.log, {}
@@ -207,7 +207,7 @@ def _run_with_damage(tmp_path, monkeypatch, caplog, damage):
 
     monkeypatch.setattr(MetricsLogger, "log", log)
     config = tiny_config(algo="cem", num_learners=0, total_steps=800, num_eval_episodes=1)
-    options = runner.RunOptions(
+    options = driver.RunOptions(
         checkpoint_every=2, tensorboard=False, compile_cache=None, async_checkpoint=False
     )
     with caplog.at_level("INFO"):

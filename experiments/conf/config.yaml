@@ -9,7 +9,7 @@ defaults:
   - override hydra/job_logging: cemrl
   - _self_
 
-# --- runner options (experiments.runner.RunOptions; not part of cemrl_jax.Config) -------------
+# --- runner options (experiments.driver.RunOptions; not part of cemrl_jax.Config) -------------
 seed: 0                   # first seed; seed k uses jax.random.key(k)
 num_seeds: 1              # seeds seed..seed+num_seeds-1, vmapped in one program
 chunk: 1                  # generations per jitted call (a lax.scan); logs/checkpoints in between

@@ -1,0 +1,170 @@
+"""How a run is driven: its options, the jitted driver, and the batch of seeds it drives.
+
+`RunOptions` are the runner's options (what a run computes is `cemrl_jax.Config`). `make_driver`
+is the one jitted call per `chunk` generations over a leading seed axis, the state donated; a seed
+that has reached the budget is frozen inside it. `SeedBatch` holds the seeds' states: a finished
+seed leaves the vmapped batch while another still has far to go (`retire_finished`), and its state
+waits, unchanged, for the checkpoints (`full_state`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cemrl_jax import core
+
+log = logging.getLogger("experiments")
+
+DEFAULT_COMPILE_CACHE = "~/.cache/cemrl_jax/xla"
+RETIRE_REMAINING = 0.1  # finished seeds leave the batch while another has > 10% of its steps to go
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a run is driven (not what it computes: that is `cemrl_jax.Config`)."""
+
+    seed: int = 0  # first seed; seeds are seed, seed+1, ..., each key = jax.random.key(seed_i)
+    num_seeds: int = 1  # seeds trained at once, vmapped in one program
+    chunk: int = 1  # generations per jitted call (a lax.scan); logs/checkpoints between calls
+    checkpoint_every: int = 10  # generations between checkpoints (0: only at the end)
+    keep_checkpoints: int = 3  # the last k checkpoints are kept
+    async_checkpoint: bool = True  # write checkpoints in a background thread
+    progress: bool = True  # a progress bar on a terminal, else a status line every 30 s
+    tensorboard: bool = True  # TensorBoard event files under <run dir>/tb
+    wandb: bool = False  # log to Weights & Biases too (needs `pip install wandb`)
+    wandb_project: str = "cemrl_jax"  # the W&B project (wandb=true)
+    wandb_entity: str | None = None  # the W&B entity (user or team); null: W&B's default
+    deterministic: bool = False  # --xla_gpu_deterministic_ops=true (set before JAX starts)
+    compile_cache: str | None = DEFAULT_COMPILE_CACHE  # JAX's persistent compilation cache
+    retire_seeds: bool = True  # a finished seed leaves the vmapped batch (1 recompile)
+
+    def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            kind = str(field.type).split(" |")[0]
+            expected = {"int": int, "bool": bool, "str": str}[kind]
+            if value is None and "None" in str(field.type):
+                continue
+            if not isinstance(value, expected) or (expected is int and isinstance(value, bool)):
+                raise ValueError(
+                    f"{field.name}={value!r} must be of type {kind}, got {type(value).__name__}"
+                )
+        for name in ("num_seeds", "chunk", "keep_checkpoints"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if self.seed < 0:
+            raise ValueError(f"seed={self.seed} must be >= 0")
+        if self.checkpoint_every < 0:
+            raise ValueError(f"checkpoint_every={self.checkpoint_every} must be >= 0")
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(range(self.seed, self.seed + self.num_seeds))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def make_driver(options: RunOptions, trainer):
+    """`(state, budget) -> (state, metrics, progress)` over a leading seed axis, `chunk`
+    generations per call, the state donated.
+
+    budget: [] int32, config.total_steps, an argument rather than a constant so that resuming
+    with a larger budget reuses the compiled program. metrics: every leaf `[num_seeds, chunk]`,
+    with `active` (a real generation: the seed had not reached the budget before it); progress:
+    `total_steps` and `generation` after the call, `[num_seeds]`.
+    """
+    guard = options.num_seeds > 1 or options.chunk > 1
+
+    def one_generation(state, budget):
+        if not guard:  # the loop never calls past the budget, so nothing to freeze
+            active = core.within_budget(state, budget)
+            new_state, metrics = trainer.step(state)
+        else:  # a finished seed keeps its state
+            new_state, metrics, active = core.step_within_budget(trainer.step, state, budget)
+        counters = {"generation": new_state.generation, "env_steps": new_state.total_steps}
+        return new_state, {**counters, **metrics, "active": active}
+
+    def drive(state, budget):
+        if options.chunk == 1:
+            state, metrics = one_generation(state, budget)
+            metrics = jax.tree.map(lambda x: x[None], metrics)
+        else:
+            state, metrics = jax.lax.scan(
+                lambda s, _: one_generation(s, budget), state, length=options.chunk
+            )  # every leaf [chunk]
+        progress = {"total_steps": state.total_steps, "generation": state.generation}
+        return state, metrics, progress
+
+    return jax.jit(jax.vmap(drive, in_axes=(0, None)), donate_argnums=0)
+
+
+class SeedBatch:
+    """The states of `seeds`: those in `active` (indices into seeds) stacked on a leading axis in
+    `state`, the retired ones apart (index into seeds -> the state of a finished seed)."""
+
+    def __init__(self, seeds: list[int]):
+        self.seeds = seeds
+        self.state = None
+        self.active = list(range(len(seeds)))
+        self.retired: dict[int, Any] = {}
+
+    def rows(self, metrics: dict[str, np.ndarray], wall_time: float) -> list[dict[str, Any]]:
+        """The driver's metrics (leaves [len(active), chunk]) as one row per generation and
+        active seed, generation-major, each with `seed` and `wall_time`."""
+        rows = []
+        for j in range(metrics["active"].shape[1]):
+            for i, index in enumerate(self.active):
+                if metrics["active"][i, j]:
+                    row = {"seed": self.seeds[index], "wall_time": wall_time}
+                    row.update({k: v[i, j] for k, v in metrics.items() if k != "active"})
+                    rows.append(row)
+        return rows
+
+    def retire_finished(self, total_steps: np.ndarray, total: int) -> bool:
+        """Takes the seeds that reached `total` steps out of the vmapped batch; True if it did.
+
+        Under vmap a finished seed's generation still runs (its result is then discarded), and a
+        generation lasts as long as its slowest seed's: TD3's seeds, whose episodes differ in
+        length, drift apart by tens of thousands of steps, and the last one would go on paying for
+        the others' episodes and updates. Retiring costs one compilation for the smaller batch, so
+        it happens only while a remaining seed has more than RETIRE_REMAINING of `total` to go.
+        `total_steps`: [len(seeds)] counted steps of every seed.
+        """
+        finished = [i for i in self.active if total_steps[i] >= total]
+        running = [i for i in self.active if total_steps[i] < total]
+        behind = total - min((total_steps[i] for i in running), default=total)
+        if not (finished and behind > RETIRE_REMAINING * total):
+            return False
+        for i in finished:
+            row = self.active.index(i)
+            self.retired[i] = jax.tree.map(lambda x, row=row: x[row], self.state)
+        rows = np.array([self.active.index(i) for i in running])
+        self.state = jax.tree.map(lambda x: x[rows], self.state)
+        self.active = running
+
+        def names(indices):
+            seeds = ", ".join(str(self.seeds[i]) for i in indices)
+            return f"seed{'s' if len(indices) > 1 else ''} {seeds}"
+
+        log.info(
+            f"{names(finished)} reached {total:,} steps: compiling for {names(running)} alone "
+            f"({int(behind):,} steps to go)"
+        )
+        return True
+
+    def full_state(self):
+        """The state of every seed, in the order of `seeds` (retired ones included)."""
+        if not self.retired:
+            return self.state
+        by_index = dict(self.retired)
+        for row, i in enumerate(self.active):
+            by_index[i] = jax.tree.map(lambda x, row=row: x[row], self.state)
+        return jax.tree.map(lambda *xs: jnp.stack(xs), *(by_index[i] for i in sorted(by_index)))
