@@ -73,7 +73,7 @@ def _render_brax(env, key, actor: Actor, params, episode_length: int, path: Path
     ended = np.flatnonzero(np.asarray(done) > 0)
     num = int(ended[0]) + 1 if ended.size else episode_length  # frames up to the termination
     frames = [first] + [jax.tree.map(lambda x, i=i: x[i], states) for i in range(num)]
-    from experiments.viewer import self_contained
+    from experiments.replay_html import self_contained
 
     text = self_contained(html.render(env.sys, frames))
     with doing("write", path):
