@@ -95,3 +95,21 @@ def test_the_command_line_runs_a_registered_algorithm_without_a_preset(tmp_path)
     saved = Config.from_dict(read_run_config(run_dir)["config"])
     assert saved.algo == random_search.NAME and saved.pop_size == 6
     assert any((run_dir / "policy").iterdir())  # the spec's policy was saved
+
+
+def test_the_memory_estimate_counts_each_algorithms_own_play_batch():
+    """multi_td3 plays A exploration + A x num_eval evaluation episodes a round (55 for A = 5),
+    not CEM-RL's pop_size + num_eval (20): the estimate follows the spec's play rows."""
+    from cemrl_jax.memory import estimate_bytes
+
+    obs, act = 27, 8
+    cem = Config(env="toy")
+    multi = Config(env="toy", algo="multi_td3")
+    assert multi.spec.play_rows(multi) == 5 * (1 + 10) and cem.spec.play_rows(cem) == 20
+    per_row = 4 * cem.episode_length * (2 * obs + act + 3) * 4  # trajectories, 4 copies
+    actor = (obs * 400 + 400) + (400 * 300 + 300) + (300 * act + act)
+    extra_rows = 55 - 20
+    # The two differ by the trajectory rows and one actor copy per extra episode (and nothing
+    # else: same buffer, same critic, same learners).
+    want = extra_rows * (per_row + 4 * actor)
+    assert estimate_bytes(multi, obs, act) - estimate_bytes(cem, obs, act) == want
