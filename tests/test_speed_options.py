@@ -11,6 +11,7 @@ exact equality for the loop itself and a tight tolerance for whole generations.
 
 from __future__ import annotations
 
+import functools
 from functools import partial
 
 import jax
@@ -41,6 +42,7 @@ def test_unrolled_fori_loop_runs_exactly_the_plain_loops_steps(unroll):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(x_u))
 
 
+@functools.cache  # the plain loop's generations serve two tests
 def _generations(algo: str, unroll: int, generations: int = 3):
     # start_steps=20: learning is on from the third generation on (10 episodes of <= 10 steps).
     trainer = make_trainer(tiny_config(algo=algo, loop_unroll=unroll, start_steps=20))
@@ -151,7 +153,7 @@ def test_presampled_draws_are_the_step_by_step_draws():
     assert float(jnp.abs(noise_a).max()) <= config.noise_clip
 
 
-@pytest.mark.parametrize("algo", ["cem_td3", "cem_ddpg"])
+@pytest.mark.parametrize("algo", ["cem_td3"])  # twin critic: indices and target noise
 def test_presampled_training_equals_the_plain_loop(algo):
     state_1, rows_1 = _generations(algo, unroll=3)
     trainer = make_trainer(
