@@ -65,7 +65,7 @@ def _ignore_closed_loop_callbacks() -> None:
 
 @dataclass(frozen=True)
 class Restored:
-    state: PyTree  # like the target, on the default device
+    state: PyTree  # like the target, placed with each target leaf's sharding where it has one
     arrays: dict[str, np.ndarray]  # the extra arrays passed to `save`
     meta: dict[str, Any]  # the metadata passed to `save`
     generation: int
@@ -203,6 +203,10 @@ class Checkpointer:
     def restore(self, target: PyTree, generation: int | None = None) -> Restored:
         """Restores into the structure of `target` (arrays or `jax.ShapeDtypeStruct`s).
 
+        A target leaf with a `sharding` (a sharded array, or `distributed.sharded_shapes`) gets
+        its array placed so, whatever the devices that saved it (checkpoints hold host copies);
+        the other leaves go to the default device.
+
         Raises CheckpointMismatch (a ValueError), naming the leaves, if the checkpoint's leaves
         differ in path, shape or dtype from `target`'s, e.g. because the config changes the size
         of the replay buffer; CheckpointDamaged, naming the file, if one cannot be read.
@@ -232,11 +236,15 @@ class Checkpointer:
         leaves = []
         for i, leaf in enumerate(target_leaves):
             value = np.asarray(stored[f"{i:05d}"])
+            sharding = getattr(leaf, "sharding", None)  # where the target says, else the default
+            if not isinstance(sharding, jax.sharding.Sharding):
+                sharding = None
             if _is_key(leaf):
                 impl = leaf.dtype._impl  # the PRNG implementation of the target's key dtype
-                leaves.append(jax.random.wrap_key_data(value, impl=impl))
+                key = jax.random.wrap_key_data(value, impl=impl)
+                leaves.append(key if sharding is None else jax.device_put(key, sharding))
             else:
-                leaves.append(jax.device_put(value))
+                leaves.append(jax.device_put(value, sharding))
         extra = {k: np.asarray(v) for k, v in payload.get("extra", {}).items()}
         state = jax.tree.unflatten(treedef, leaves)
         return Restored(state=state, arrays=extra, meta=meta["user"], generation=generation)

@@ -4,7 +4,7 @@ axis over a `jax.sharding.Mesh`.
 Every leaf of a vmapped run has the seeds on its leading axis; here that axis is split over a
 one-dimensional mesh (axis name `SEEDS`) with `NamedSharding(mesh, P("seeds"))`, and `jax.jit`
 with those shardings compiles one SPMD program in which each device runs its share of the seeds
-(JAX's partitioner splits the vmapped program; nothing else changes). `make_train(config)` is the
+(`jax.shard_map` of the vmapped program; nothing else changes). `make_train(config)` is the
 same function with or without it.
 
     from cemrl_jax import Config, distributed
@@ -76,6 +76,12 @@ def choose_devices(requested: int | str, num_seeds: int) -> tuple[int, str | Non
     return requested, None
 
 
+def fallback_devices(num_devices: int, num_seeds: int) -> int:
+    """The most devices, at most `num_devices`, over which `num_seeds` seeds divide evenly (the
+    runner's count once finished seeds have left the batch)."""
+    return max(d for d in range(1, num_devices + 1) if num_seeds % d == 0)
+
+
 def seed_mesh(num_devices: int | None = None, devices=None) -> Mesh:
     """A one-axis mesh (`SEEDS`) of the first `num_devices` of `devices` (default: every device
     JAX sees, across processes in a multi-process run)."""
@@ -120,10 +126,20 @@ def sharded_shapes(tree, mesh: Mesh):
 
 def jit_over_seeds(fn, mesh: Mesh, num_replicated: int = 0, donate_argnums=()):
     """`jax.jit(fn)` with its first argument and every output sharded over the seeds, and the
-    next `num_replicated` arguments copied to every device."""
+    next `num_replicated` arguments copied to every device.
+
+    `fn` (vmapped over the seeds) runs under `jax.shard_map`: each device runs it on its own
+    seeds, exactly the program one device would run for them. Left to the partitioner alone, the
+    sharding of some intermediates (inside the loops) is its choice, and a choice that computes
+    one over every seed rounds differently. A reduction over the seed axis inside `fn` (none of
+    the training programs has one that changes a seed's result) would see the device's seeds
+    only.
+    """
+    specs = (P(SEEDS), *([P()] * num_replicated))
+    local = jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=P(SEEDS), check_vma=False)
     seeds, copies = seed_sharding(mesh), replicated(mesh)
     return jax.jit(
-        fn,
+        local,
         in_shardings=(seeds, *([copies] * num_replicated)),
         out_shardings=seeds,
         donate_argnums=donate_argnums,

@@ -31,7 +31,7 @@ import numpy as np
 import yaml
 
 import cemrl_jax
-from cemrl_jax import core, guards
+from cemrl_jax import core, distributed, guards
 from cemrl_jax.checkpoint import Checkpointer, save_policy
 from cemrl_jax.config import Config
 from cemrl_jax.core import final_evaluation
@@ -75,15 +75,19 @@ class RunOptions:
     deterministic: bool = False  # --xla_gpu_deterministic_ops=true (set before JAX starts)
     compile_cache: str | None = DEFAULT_COMPILE_CACHE  # JAX's persistent compilation cache
     retire_seeds: bool = True  # a finished seed leaves the vmapped batch (Runner._retire_finished)
+    # devices the seeds are sharded over (cemrl_jax.distributed): a count that divides num_seeds,
+    # or auto (0): every device when num_seeds divides evenly over them, else one
+    devices: int | str = "auto"
 
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
-            kind = str(field.type).split(" |")[0]
-            expected = {"int": int, "bool": bool, "str": str}[kind]
+            kinds = [k for k in str(field.type).split(" | ") if k != "None"]
+            kind = " or ".join(kinds)
+            expected = tuple({"int": int, "bool": bool, "str": str}[k] for k in kinds)
             if value is None and "None" in str(field.type):
                 continue
-            if not isinstance(value, expected) or (expected is int and isinstance(value, bool)):
+            if not isinstance(value, expected) or (bool not in expected and isinstance(value, bool)):
                 raise ValueError(
                     f"{field.name}={value!r} must be of type {kind}, got {type(value).__name__}"
                 )
@@ -94,6 +98,8 @@ class RunOptions:
             raise ValueError(f"seed={self.seed} must be >= 0")
         if self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every={self.checkpoint_every} must be >= 0")
+        if self.devices != distributed.AUTO and (isinstance(self.devices, str) or self.devices < 0):
+            raise ValueError(f"devices={self.devices!r} must be a count >= 1, or auto (or 0)")
 
     @property
     def seeds(self) -> list[int]:
@@ -140,9 +146,10 @@ def read_run_config(run_dir: str | os.PathLike) -> dict[str, Any]:
 # --- the jitted unit ----------------------------------------------------------------------------
 
 
-def make_driver(options: RunOptions, trainer):
+def make_driver(options: RunOptions, trainer, mesh=None):
     """`(state, budget) -> (state, metrics, final, progress)` over a leading seed axis, `chunk`
-    generations per call, the state donated.
+    generations per call, the state donated; with a `mesh` (`distributed.seed_mesh`), the seed
+    axis of the state and of every output is sharded over its devices.
 
     budget: [] int32, config.total_steps, an argument rather than a constant so that resuming
     with a larger budget reuses the compiled program. metrics: every leaf `[num_seeds, chunk]`,
@@ -203,7 +210,9 @@ def make_driver(options: RunOptions, trainer):
         final = {k: v[:, None] for k, v in {**final, "active": crossed}.items()}
         return state, metrics, final, progress
 
-    return jax.jit(drive_all, donate_argnums=0)
+    if mesh is None:
+        return jax.jit(drive_all, donate_argnums=0)
+    return distributed.jit_over_seeds(drive_all, mesh, num_replicated=1, donate_argnums=0)
 
 
 # --- signals, progress --------------------------------------------------------------------------
@@ -404,7 +413,12 @@ class Runner:
         self.trainer = make_trainer(with_warp_worlds(config, options.num_seeds))
         self.env = self.trainer.env
         self.obs_size = self.trainer.obs_size
-        self.need = check_fits(config, self.obs_size, self.env.action_size, options.num_seeds)
+        # The seeds' devices (ValueError before compiling if the count breaks the rule).
+        self.num_devices, note = distributed.choose_devices(options.devices, options.num_seeds)
+        if note:
+            log.info(note)
+        per_device = options.num_seeds // self.num_devices
+        self.need = check_fits(config, self.obs_size, self.env.action_size, per_device)
         self._announce()
         self.keys = jax.vmap(jax.random.key)(jnp.asarray(self.seeds, dtype=jnp.uint32))
         self.init = jax.jit(jax.vmap(self.trainer.init))
@@ -457,6 +471,8 @@ class Runner:
             return config_changes(saved["config"], self.config.to_dict())
 
         abstract = jax.eval_shape(self.init, self.keys)
+        if self.num_devices > 1:  # restored straight onto this run's devices, whatever saved it
+            abstract = distributed.sharded_shapes(abstract, distributed.seed_mesh(self.num_devices))
         restored = restore_newest_intact(self.checkpointer, abstract, check_meta, changes_from)
         saved = restored.meta
         changes = changes_from(saved)
@@ -510,9 +526,21 @@ class Runner:
         return step
 
     def _lower(self):
-        driver = make_driver(self.options, self.trainer)
+        mesh = self._seed_mesh()
+        driver = make_driver(self.options, self.trainer, mesh)
         self.budget = jnp.asarray(self.config.total_steps, jnp.int32)
+        if mesh is not None:
+            self.state = distributed.shard_seeds(self.state, mesh)
+            self.budget = jax.device_put(self.budget, distributed.replicated(mesh))
         return driver.lower(self.state, self.budget).compile()
+
+    def _seed_mesh(self):
+        """The mesh the seeds in `active` are sharded over (None: one device): `num_devices`, or
+        once seeds have retired, the most of them that the remaining seeds divide evenly."""
+        count = distributed.fallback_devices(self.num_devices, len(self.active))
+        if count != self.num_devices:
+            log.info(f"{len(self.active)} seeds left: sharded over {count} of the devices")
+        return None if count == 1 else distributed.seed_mesh(count)
 
     def _retire_finished(self) -> bool:
         """Takes the seeds that reached total_steps out of the vmapped batch; True if it did.
@@ -532,7 +560,7 @@ class Runner:
             return False
         for i in finished:
             row = self.active.index(i)
-            self.retired[i] = jax.tree.map(lambda x, row=row: x[row], self.state)
+            self.retired[i] = self._one_seed(row)
         rows = np.array([self.active.index(i) for i in running])
         self.state = jax.tree.map(lambda x: x[rows], self.state)
         self.active = running
@@ -547,13 +575,19 @@ class Runner:
         )
         return True
 
+    def _one_seed(self, row: int):
+        """Row `row` of the state, on the first device (seeds sharded over several devices are
+        gathered there to be stacked)."""
+        one = jax.tree.map(lambda x: x[row], self.state)
+        return one if self.num_devices == 1 else jax.device_put(one, jax.devices()[0])
+
     def _full_state(self):
         """The state of every seed, in the order of `seeds` (retired ones included)."""
         if not self.retired:
             return self.state
         by_index = dict(self.retired)
         for row, i in enumerate(self.active):
-            by_index[i] = jax.tree.map(lambda x, row=row: x[row], self.state)
+            by_index[i] = self._one_seed(row)
         return jax.tree.map(lambda *xs: jnp.stack(xs), *(by_index[i] for i in sorted(by_index)))
 
     # --- the loop ------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ wandb_entity: null
 deterministic: false      # XLA_FLAGS=--xla_gpu_deterministic_ops=true (slower on GPU)
 compile_cache: ~/.cache/cemrl_jax/xla   # JAX's persistent compilation cache (null: off)
 retire_seeds: true        # a seed that reached total_steps leaves the vmapped batch (1 recompile)
+devices: auto             # devices the seeds are sharded over: a count dividing num_seeds, or auto
 resume: null              # a run directory to continue from its last checkpoint
 
 hydra:
