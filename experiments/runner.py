@@ -87,7 +87,8 @@ class RunOptions:
             expected = tuple({"int": int, "bool": bool, "str": str}[k] for k in kinds)
             if value is None and "None" in str(field.type):
                 continue
-            if not isinstance(value, expected) or (bool not in expected and isinstance(value, bool)):
+            wrong_bool = bool not in expected and isinstance(value, bool)
+            if not isinstance(value, expected) or wrong_bool:
                 raise ValueError(
                     f"{field.name}={value!r} must be of type {kind}, got {type(value).__name__}"
                 )

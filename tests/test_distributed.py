@@ -71,8 +71,9 @@ def test_the_device_rule_in_one_line():
 )
 def test_bad_device_counts_are_refused_in_one_line_before_compiling(tmp_path, args, message):
     run_dir = tmp_path / "run"
+    command = [sys.executable, "-m", "experiments.run", *CLI_TINY_ARGS, *args]
     result = subprocess.run(
-        [sys.executable, "-m", "experiments.run", *CLI_TINY_ARGS, *args, f"hydra.run.dir={run_dir}"],
+        [*command, f"hydra.run.dir={run_dir}"],
         cwd=ROOT,
         env=forced_env(4),
         capture_output=True,

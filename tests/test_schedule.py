@@ -3,8 +3,9 @@
 Reference (docs/faithfulness.md, 'gradient schedule'): for learner i = 0..L-1 in turn,
 actor_steps // L critic steps with target actions from learner i as sampled, then actor_steps
 actor steps of learner i from a fresh Adam against the critic as it is now.
-`gradient_schedule.gradient_phase` runs the critic blocks in a `lax.scan` and the actor blocks at once under
-`jax.vmap`. Step i of a block draws its minibatch (and target noise) from fold_in(block key, i).
+`gradient_schedule.gradient_phase` runs the critic blocks in a `lax.scan` and the actor blocks at
+once under `jax.vmap`. Step i of a block draws its minibatch (and target noise) from
+fold_in(block key, i).
 """
 
 from __future__ import annotations
