@@ -18,6 +18,7 @@ from cemrl_jax import distributed
 HERE = Path(__file__).parent
 ROOT = HERE.parent
 TIMEOUT = 600
+CLOSE_GENERATIONS = 6
 
 
 def forced_env(num_devices: int) -> dict[str, str]:
@@ -84,3 +85,48 @@ def test_bad_device_counts_are_refused_in_one_line_before_compiling(tmp_path, ar
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith(message), result.stderr
     assert "compiling" not in result.stdout + result.stderr
+
+
+def test_the_cli_on_2_devices_equals_1_device_to_float_rounding(tmp_path):
+    """`devices=2 num_seeds=2` (one seed a device; after the first seed retires the other runs
+    alone) against `devices=1`: the same rows and counters; the floats of the first
+    CLOSE_GENERATIONS generations within 1e-4 (the driver compiled for several devices rounds the
+    gradients' sums differently on CPU, and training then amplifies the difference)."""
+    import numpy as np
+    from conftest import metrics_without_wall_time
+
+    runs = {}
+    for devices in (2, 1):
+        run_dir = tmp_path / f"devices{devices}"
+        result = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "experiments.run",
+                *CLI_TINY_ARGS,
+                f"devices={devices}",
+                "tensorboard=false",
+                f"compile_cache={tmp_path / 'cache'}",
+                f"hydra.run.dir={run_dir}",
+            ],
+            cwd=ROOT,
+            env=forced_env(2),
+            capture_output=True,
+            text=True,
+            timeout=TIMEOUT,
+        )
+        assert result.returncode == 0, result.stderr
+        runs[devices] = metrics_without_wall_time(run_dir)
+    header, *sharded = runs[2]
+    assert runs[1][0] == header
+    one = runs[1][1:]
+    assert len(sharded) == len(one)
+    exact = [header.index(c) for c in ("seed", "generation", "env_steps", "final_eval")]
+    generation = header.index("generation")
+    for a, b in zip(sharded, one, strict=True):
+        assert [a[i] for i in exact] == [b[i] for i in exact]
+        if int(a[generation]) > CLOSE_GENERATIONS:
+            continue  # training amplifies the last-bit differences: later rows drift apart
+        x = np.array([v or "nan" for v in a], float)
+        y = np.array([v or "nan" for v in b], float)
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5, equal_nan=True)
