@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cemrl_jax import core
+from cemrl_jax import core, distributed
 
 log = logging.getLogger("experiments")
 
@@ -44,15 +44,20 @@ class RunOptions:
     deterministic: bool = False  # --xla_gpu_deterministic_ops=true (set before JAX starts)
     compile_cache: str | None = DEFAULT_COMPILE_CACHE  # JAX's persistent compilation cache
     retire_seeds: bool = True  # a finished seed leaves the vmapped batch (1 recompile)
+    # devices the seeds are sharded over (cemrl_jax.distributed): a count that divides num_seeds,
+    # or auto (0): every device when num_seeds divides evenly over them, else one
+    devices: int | str = "auto"
 
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
-            kind = str(field.type).split(" |")[0]
-            expected = {"int": int, "bool": bool, "str": str}[kind]
+            kinds = [k for k in str(field.type).split(" | ") if k != "None"]
+            kind = " or ".join(kinds)
+            expected = tuple({"int": int, "bool": bool, "str": str}[k] for k in kinds)
             if value is None and "None" in str(field.type):
                 continue
-            if not isinstance(value, expected) or (expected is int and isinstance(value, bool)):
+            wrong_bool = bool not in expected and isinstance(value, bool)
+            if not isinstance(value, expected) or wrong_bool:
                 raise ValueError(
                     f"{field.name}={value!r} must be of type {kind}, got {type(value).__name__}"
                 )
@@ -63,6 +68,8 @@ class RunOptions:
             raise ValueError(f"seed={self.seed} must be >= 0")
         if self.checkpoint_every < 0:
             raise ValueError(f"checkpoint_every={self.checkpoint_every} must be >= 0")
+        if self.devices != distributed.AUTO and (isinstance(self.devices, str) or self.devices < 0):
+            raise ValueError(f"devices={self.devices!r} must be a count >= 1, or auto (or 0)")
 
     @property
     def seeds(self) -> list[int]:
@@ -72,9 +79,10 @@ class RunOptions:
         return dataclasses.asdict(self)
 
 
-def make_driver(options: RunOptions, trainer):
+def make_driver(options: RunOptions, trainer, mesh=None):
     """`(state, budget) -> (state, metrics, final, progress)` over a leading seed axis, `chunk`
-    generations per call, the state donated.
+    generations per call, the state donated; with a `mesh` (`distributed.seed_mesh`), the seed
+    axis of the state and of every output is sharded over its devices.
 
     budget: [] int32, config.total_steps, an argument rather than a constant so that resuming
     with a larger budget reuses the compiled program. metrics: every leaf `[num_seeds, chunk]`,
@@ -135,15 +143,18 @@ def make_driver(options: RunOptions, trainer):
         final = {k: v[:, None] for k, v in {**final, "active": crossed}.items()}
         return state, metrics, final, progress
 
-    return jax.jit(drive_all, donate_argnums=0)
+    if mesh is None:
+        return jax.jit(drive_all, donate_argnums=0)
+    return distributed.jit_over_seeds(drive_all, mesh, num_replicated=1, donate_argnums=0)
 
 
 class SeedBatch:
     """The states of `seeds`: those in `active` (indices into seeds) stacked on a leading axis in
     `state`, the retired ones apart (index into seeds -> the state of a finished seed)."""
 
-    def __init__(self, seeds: list[int]):
+    def __init__(self, seeds: list[int], num_devices: int = 1):
         self.seeds = seeds
+        self.num_devices = num_devices  # the seeds are sharded over this many devices
         self.state = None
         self.active = list(range(len(seeds)))
         self.retired: dict[int, Any] = {}
@@ -177,7 +188,7 @@ class SeedBatch:
             return False
         for i in finished:
             row = self.active.index(i)
-            self.retired[i] = jax.tree.map(lambda x, row=row: x[row], self.state)
+            self.retired[i] = self.one_seed(row)
         rows = np.array([self.active.index(i) for i in running])
         self.state = jax.tree.map(lambda x: x[rows], self.state)
         self.active = running
@@ -192,11 +203,25 @@ class SeedBatch:
         )
         return True
 
+    def one_seed(self, row: int):
+        """Row `row` of the state, on the first device (seeds sharded over several devices are
+        gathered there to be stacked)."""
+        one = jax.tree.map(lambda x: x[row], self.state)
+        return one if self.num_devices == 1 else jax.device_put(one, jax.devices()[0])
+
+    def mesh(self):
+        """The mesh the active seeds are sharded over (None: one device): `num_devices`, or once
+        seeds have retired, the most of them that the remaining seeds divide evenly."""
+        count = distributed.fallback_devices(self.num_devices, len(self.active))
+        if count != self.num_devices:
+            log.info(f"{len(self.active)} seeds left: sharded over {count} of the devices")
+        return None if count == 1 else distributed.seed_mesh(count)
+
     def full_state(self):
         """The state of every seed, in the order of `seeds` (retired ones included)."""
         if not self.retired:
             return self.state
         by_index = dict(self.retired)
         for row, i in enumerate(self.active):
-            by_index[i] = jax.tree.map(lambda x, row=row: x[row], self.state)
+            by_index[i] = self.one_seed(row)
         return jax.tree.map(lambda *xs: jnp.stack(xs), *(by_index[i] for i in sorted(by_index)))

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cemrl_jax import distributed
 from cemrl_jax.config import Config
 from cemrl_jax.envs import with_warp_worlds
 from cemrl_jax.logger import MetricsLogger, order_columns
@@ -99,7 +100,12 @@ class Runner:
         self.trainer = make_trainer(with_warp_worlds(config, options.num_seeds))
         self.env = self.trainer.env
         self.obs_size = self.trainer.obs_size
-        self.need = check_fits(config, self.obs_size, self.env.action_size, options.num_seeds)
+        # The seeds' devices (ValueError before compiling if the count breaks the rule).
+        self.num_devices, note = distributed.choose_devices(options.devices, options.num_seeds)
+        if note:
+            log.info(note)
+        per_device = options.num_seeds // self.num_devices
+        self.need = check_fits(config, self.obs_size, self.env.action_size, per_device)
         announce(config, self.trainer, self.seeds, self.need, run_dir, options.deterministic)
         self.keys = jax.vmap(jax.random.key)(jnp.asarray(self.seeds, dtype=jnp.uint32))
         self.init = jax.jit(jax.vmap(self.trainer.init))
@@ -114,7 +120,8 @@ class Runner:
         self.started = time.monotonic()
         self.last_checkpoint: int | None = None
         self.clock = GenerationClock()  # measured generation times (for a Ctrl-C's message)
-        self.batch = SeedBatch(self.seeds)  # the seeds' states, those still training stacked
+        # the seeds' states, those still training stacked (and sharded over num_devices)
+        self.batch = SeedBatch(self.seeds, self.num_devices)
         try:
             if resume:
                 self._restore()
@@ -131,6 +138,8 @@ class Runner:
 
     def _restore(self) -> None:
         abstract = jax.eval_shape(self.init, self.keys)
+        if self.num_devices > 1:  # restored straight onto this run's devices, whatever saved it
+            abstract = distributed.sharded_shapes(abstract, distributed.seed_mesh(self.num_devices))
         restored, changes = restore_run(
             self.run_dir, self.checkpointer, abstract, self.config.to_dict(), self.seeds
         )
@@ -166,8 +175,12 @@ class Runner:
         return step
 
     def _lower(self):
-        driver = make_driver(self.options, self.trainer)
+        mesh = self.batch.mesh()
+        driver = make_driver(self.options, self.trainer, mesh)
         self.budget = jnp.asarray(self.config.total_steps, jnp.int32)
+        if mesh is not None:
+            self.batch.state = distributed.shard_seeds(self.batch.state, mesh)
+            self.budget = jax.device_put(self.budget, distributed.replicated(mesh))
         return driver.lower(self.batch.state, self.budget).compile()
 
     def _retire_finished(self) -> bool:
