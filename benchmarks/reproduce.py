@@ -1,0 +1,301 @@
+"""The paper's Tables 1-2 and learning curves: run a plan, resume it, collect it, write the report.
+
+A plan is a list of (environment, algorithm) runs with one seed count and budget (the paper: ten
+seeds vmapped in one program, 1M counted steps). Each run is one
+`python -m experiments.run env=<env> algo=<algo> num_seeds=<n> total_steps=<steps>` in
+`--runs/<env>-<algo>`, one after another (processes sharing a GPU take turns). A run that is done
+(every seed has its final-evaluation row) is skipped; one that a `--deadline` stopped (SIGTERM: the
+runner writes a checkpoint) is resumed by the next call, so a 1M-step run finishes over several
+calls on the same machine. After every run, `--results/<env>-<algo>.json` holds its final scores
+per seed, mean, std and median, each seed's curve, the card, the commit, compile and training
+seconds.
+
+    python -m benchmarks.reproduce --stage 1 --deadline 540         # CEM-TD3 and CEM, 5 envs
+    python -m benchmarks.reproduce --stage 2                          # TD3
+    python -m benchmarks.reproduce --report                           # REPRODUCTION.md + figures
+
+`--report` writes `REPRODUCTION.md` from the results folder (no run needed): Table 1 (CEM, TD3,
+multi-actor TD3, CEM-TD3) and Table 2 (ERL, CEM-DDPG, CEM-TD3) with the paper's figures beside
+ours, the ordering checks the paper's claims rest on (CEM-TD3 >= TD3, CEM-TD3 >> CEM, CEM-TD3's
+spread against TD3's) per environment, and one figure per environment (`experiments.plot` on the
+run directories). Brax scores are not on the Gym scale: compare orderings and gaps, not values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from benchmarks.algorithms import _tail, _wait, saved_run, summarize
+
+ENVS = ("halfcheetah", "hopper", "walker2d", "swimmer", "ant")
+# The paper's order of work: what the speed work lets us afford first.
+STAGES = {
+    1: ("cem_td3", "cem"),
+    2: ("td3",),
+    3: ("cem_ddpg", "multi_td3", "erl"),
+}
+TABLES = {
+    "Table 1": ("cem", "td3", "multi_td3", "cem_td3"),
+    "Table 2": ("erl", "cem_ddpg", "cem_td3"),
+}
+NAMES = {"cem": "CEM", "td3": "TD3", "multi_td3": "multi-actor TD3", "cem_td3": "CEM-TD3",
+         "erl": "ERL", "cem_ddpg": "CEM-DDPG"}
+# Pourchot & Sigaud (ICLR 2019), Tables 1 and 2: (mean, "Var." as printed, median), 10 seeds,
+# 1M steps, Gym MuJoCo v2.
+PAPER = {
+    "cem": {"halfcheetah": (2940, "12%", 3045), "hopper": (1055, "1.3%", 1040),
+            "walker2d": (928, "5.4%", 934), "swimmer": (351, "2.7%", 361),
+            "ant": (487, "6.7%", 506)},
+    "td3": {"halfcheetah": (9630, "2.1%", 9606), "hopper": (3355, "5.1%", 3626),
+            "walker2d": (3808, "8.9%", 3882), "swimmer": (63, "14%", 47),
+            "ant": (4027, "10%", 4587)},
+    "multi_td3": {"halfcheetah": (9662, "2.8%", 9710), "hopper": (2056, "20%", 2376),
+                  "walker2d": (3934, "4.1%", 3954), "swimmer": (76, "14%", 60),
+                  "ant": (3567, "22%", 3911)},
+    "cem_td3": {"halfcheetah": (10725, "3.7%", 11539), "hopper": (3613, "2.9%", 3722),
+                "walker2d": (4711, "3.3%", 4637), "swimmer": (75, "15%", 62),
+                "ant": (4251, "5.9%", 4310)},
+    "erl": {"halfcheetah": (8684, "1.5%", 8675), "hopper": (2288, "10.5%", 2267),
+            "walker2d": (2188, "15%", 2338), "swimmer": (350, "2.41%", 360),
+            "ant": (3716, "18.1%", 4240)},
+    "cem_ddpg": {"halfcheetah": (11035, "2.7%", 11276), "hopper": (3444, "1.6%", 3499),
+                 "walker2d": (2865, "7.6%", 2958), "swimmer": (268, "12%", 279),
+                 "ant": (2170, "52%", 3574)},
+}
+FAR_BETTER = 1.5  # "CEM-TD3 >> CEM": at least this ratio of mean final scores
+
+
+# --- running ------------------------------------------------------------------------------------
+
+
+def final_scores(run_dir: Path) -> dict[str, float]:
+    """Seed -> its final score: the final-evaluation row's return, else the seed's last row's."""
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        return {}
+    last, final = {}, {}
+    for row in csv.DictReader(open(path)):
+        last[row["seed"]] = float(row["eval_return"])
+        if row.get("final_eval") in ("1", "True"):
+            final[row["seed"]] = float(row["eval_return"])
+    return {seed: final.get(seed, value) for seed, value in last.items()}
+
+
+def is_done(run_dir: Path, seeds: int) -> bool:
+    """Every seed has its final-evaluation row: the run reached its budget."""
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        return False
+    finals = {r["seed"] for r in csv.DictReader(open(path)) if r.get("final_eval") in ("1", "True")}
+    return len(finals) >= seeds
+
+
+def command(args, env: str, algo: str, run_dir: Path) -> list[str]:
+    """The runner's command line for one run: fresh, or `resume=` if it holds a checkpoint."""
+    expected = {"env": env, "algo": algo, "num_seeds": args.seeds,
+                "total_steps": args.total_steps,
+                **{k: yaml.safe_load(v) for k, _, v in (p.partition("=") for p in args.set)}}
+    if saved_run(str(run_dir), expected):
+        return [sys.executable, "-m", "experiments.run", f"resume={run_dir}"]
+    return [sys.executable, "-m", "experiments.run", f"env={env}", f"algo={algo}",
+            f"num_seeds={args.seeds}", f"total_steps={args.total_steps}", "progress=false",
+            "tensorboard=false", f"checkpoint_every={args.checkpoint_every}",
+            f"hydra.run.dir={run_dir}", *args.set]
+
+
+def collect(args, env: str, algo: str, run_dir: Path) -> dict:
+    """`--results/<env>-<algo>.json`: what the report reads of one run."""
+    scores = final_scores(run_dir)
+    values = np.array(list(scores.values()), float)
+    summary = summarize(str(run_dir))
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip() or None
+    result = {
+        "env": env, "algo": algo, "seeds": len(scores), "total_steps": args.total_steps,
+        "set": list(args.set), "done": is_done(run_dir, args.seeds),
+        "final_scores": scores,
+        "mean": float(values.mean()) if len(values) else None,
+        "std": float(values.std()) if len(values) else None,
+        "median": float(np.median(values)) if len(values) else None,
+        "curves": summary.get("curves", {}), "device": summary.get("device"),
+        "compile_s": summary.get("compile_s"), "train_s": summary.get("train_s"),
+        "steps": summary.get("steps"), "commit": commit,
+        "date": datetime.date.today().isoformat(), "run_dir": str(run_dir),
+    }
+    out = Path(args.results)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{env}-{algo}.json").write_text(json.dumps(result, indent=1))
+    return result
+
+
+def run_plan(args) -> list[dict]:
+    start = time.monotonic()
+    algos = args.algos.split(",") if args.algos else [a for s in args.stage for a in STAGES[s]]
+    envs = args.envs.split(",")
+    results = []
+    for algo in algos:
+        for env in envs:
+            run_dir = Path(args.runs).resolve() / f"{env}-{algo}"
+            if is_done(run_dir, args.seeds):
+                print(f"{env} {algo}: done", flush=True)
+                results.append(collect(args, env, algo, run_dir))
+                continue
+            if time.monotonic() - start >= args.deadline:
+                print(f"{env} {algo}: not started before the deadline", flush=True)
+                continue
+            cmd = command(args, env, algo, run_dir)
+            run_dir.mkdir(parents=True, exist_ok=True)
+            print(f"{env} {algo}: {'resumed' if 'resume=' in cmd[-1] else 'started'}", flush=True)
+            env_vars = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+            with open(run_dir / "stdout.txt", "a") as out:
+                proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env_vars)
+                stopped = _wait(proc, start + args.deadline)
+            if not stopped and proc.returncode != 0:
+                print(f"{env} {algo} failed (exit {proc.returncode}):\n"
+                      f"{_tail(str(run_dir / 'stdout.txt'))}", flush=True)
+            result = collect(args, env, algo, run_dir)
+            print(f"{env} {algo}: {'done' if result['done'] else 'stopped'}, "
+                  f"{result['seeds']} seeds, mean {result['mean']}", flush=True)
+            results.append(result)
+    return results
+
+
+# --- the report ---------------------------------------------------------------------------------
+
+
+def load_results(folder: Path) -> dict[tuple[str, str], dict]:
+    return {(r["env"], r["algo"]): r for r in map(json.loads, (p.read_text() for p in
+            sorted(folder.glob("*-*.json"))))}
+
+
+def _ours(r: dict | None) -> str:
+    if r is None or r.get("mean") is None:
+        return "pending"
+    spread = r["std"] / abs(r["mean"]) if r["mean"] else float("nan")
+    done = "" if r["done"] else f", stopped at {r['steps']:,.0f} steps"
+    return (f"{r['mean']:.0f} ± {r['std']:.0f} ({spread:.1%}), median {r['median']:.0f} "
+            f"[{r['seeds']} seeds{done}]")
+
+
+def _paper(algo: str, env: str) -> str:
+    mean, var, median = PAPER[algo][env]
+    return f"{mean} ({var}), median {median}"
+
+
+def orderings(results: dict, env: str) -> list[str]:
+    """The paper's claims on `env`, each said to hold, fail, or wait for its runs."""
+    def mean(algo):
+        r = results.get((env, algo))
+        return None if r is None or r.get("mean") is None else r
+
+    cem_td3, td3, cem = mean("cem_td3"), mean("td3"), mean("cem")
+    lines = []
+    if cem_td3 and td3:
+        holds = cem_td3["mean"] >= td3["mean"]
+        lines.append(f"CEM-TD3 >= TD3: {'holds' if holds else 'does not hold'} "
+                     f"({cem_td3['mean']:.0f} vs {td3['mean']:.0f})")
+        ours = cem_td3["std"] / max(abs(cem_td3["mean"]), 1e-9)
+        theirs = td3["std"] / max(abs(td3["mean"]), 1e-9)
+        lines.append(f"CEM-TD3's spread {'<=' if ours <= theirs else '>'} TD3's "
+                     f"({ours:.1%} vs {theirs:.1%})")
+    else:
+        lines.append("CEM-TD3 >= TD3: pending")
+    if cem_td3 and cem:
+        ratio = cem_td3["mean"] / cem["mean"] if cem["mean"] > 0 else float("inf")
+        holds = ratio >= FAR_BETTER
+        lines.append(f"CEM-TD3 >> CEM (x{FAR_BETTER}): {'holds' if holds else 'does not hold'} "
+                     f"({cem_td3['mean']:.0f} vs {cem['mean']:.0f})")
+    else:
+        lines.append("CEM-TD3 >> CEM: pending")
+    return lines
+
+
+def report(results: dict, figures: list[str]) -> str:
+    cards = sorted({str(r.get("device")) for r in results.values() if r.get("device")})
+    out = [
+        "# Reproduction: the paper's Tables 1-2 on Brax",
+        "",
+        "Generated by `python -m benchmarks.reproduce --report` from the results folder. Ours: "
+        "mean ± std over seeds of the final score (the final mean actor's evaluation, "
+        "`final_eval` rows), std / |mean| in parentheses, the median, the seeds and whether the "
+        "run reached its budget. Paper: Pourchot & Sigaud (ICLR 2019), Gym MuJoCo v2, its "
+        "\"Var.\" column as printed. Brax scores are on another scale: what must match is the "
+        "ordering and the gaps.",
+        "",
+        f"Cards: {', '.join(cards) if cards else 'none yet'}.",
+    ]
+    for title, algos in TABLES.items():
+        out += ["", f"## {title}", "",
+                "| environment | " + " | ".join(f"{NAMES[a]} (ours) | {NAMES[a]} (paper)"
+                                                for a in algos) + " |",
+                "| --- |" + " --- | --- |" * len(algos)]
+        for env in ENVS:
+            cells = [f"{_ours(results.get((env, a)))} | {_paper(a, env)}" for a in algos]
+            out.append(f"| {env} | " + " | ".join(cells) + " |")
+    out += ["", "## The paper's claims, per environment", ""]
+    for env in ENVS:
+        out.append(f"- **{env}**: " + "; ".join(orderings(results, env)))
+    if figures:
+        out += ["", "## Learning curves", ""]
+        out += [f"![{Path(f).stem}]({f})" for f in figures]
+    return "\n".join(out) + "\n"
+
+
+def write_report(args) -> Path:
+    results = load_results(Path(args.results))
+    figures = []
+    run_dirs = sorted({r["run_dir"] for r in results.values() if Path(r["run_dir"]).exists()})
+    if run_dirs and not args.no_figures:
+        from experiments import plot
+
+        fig_dir = Path(args.results) / "figures"
+        plot.main([*run_dirs, "--out", str(fig_dir), "--by", "algo"])
+        here = Path(args.report).resolve().parent
+        figures = [os.path.relpath(p, here) for p in sorted(fig_dir.glob("*.png"))]
+    path = Path(args.report)
+    path.write_text(report(results, figures))
+    print(f"wrote {path} ({len(results)} runs)")
+    return path
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.reproduce", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--stage", type=int, nargs="+", default=[1], choices=sorted(STAGES))
+    parser.add_argument("--algos", default="", help="instead of --stage: these algorithms")
+    parser.add_argument("--envs", default=",".join(ENVS))
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--total-steps", type=int, default=1_000_000)
+    parser.add_argument("--set", nargs="*", default=[], help="more key=value for every run")
+    parser.add_argument("--checkpoint-every", type=int, default=10)
+    parser.add_argument("--deadline", type=float, default=float("inf"),
+                        help="seconds: then the run going is stopped (resumed next call)")
+    parser.add_argument("--runs", default="runs/reproduce")
+    parser.add_argument("--results", default="results/reproduce")
+    parser.add_argument("--report", nargs="?", const="REPRODUCTION.md", default=None,
+                        help="write the report (default REPRODUCTION.md) instead of running")
+    parser.add_argument("--no-figures", action="store_true")
+    return parser
+
+
+def main(argv=None):
+    args = make_parser().parse_args(argv)
+    if args.report is not None:
+        write_report(args)
+    else:
+        run_plan(args)
+
+
+if __name__ == "__main__":
+    main()

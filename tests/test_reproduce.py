@@ -1,0 +1,69 @@
+"""The reproduction driver: a plan runs once, is skipped when done, is collected per run; the
+report puts the paper's figures beside ours and judges the paper's claims from the numbers."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+from conftest import CLI_TINY_ARGS
+
+from benchmarks import reproduce
+
+
+def test_a_plan_runs_collects_and_then_skips_what_is_done(tmp_path, capsys):
+    skip = ("env=", "num_seeds=", "total_steps=", "checkpoint_every=")
+    tiny = [a for a in CLI_TINY_ARGS if not a.startswith(skip)]
+    args = ["--envs", "toy_terminating", "--algos", "cem", "--seeds", "2", "--total-steps",
+            "400", "--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "results"),
+            "--set", *tiny, "compile_cache=null"]
+    reproduce.main(args)
+    assert "toy_terminating cem: started" in capsys.readouterr().out
+    result = json.loads((tmp_path / "results" / "toy_terminating-cem.json").read_text())
+    assert result["done"] and result["seeds"] == 2 and result["total_steps"] == 400
+    # The final scores are the final-evaluation rows of metrics.csv (an independent read).
+    rows = list(csv.DictReader(open(tmp_path / "runs" / "toy_terminating-cem" / "metrics.csv")))
+    finals = {r["seed"]: float(r["eval_return"]) for r in rows if r["final_eval"] in ("1", "True")}
+    assert result["final_scores"] == finals and len(finals) == 2
+    values = np.array(list(finals.values()))
+    assert result["mean"] == float(values.mean()) and result["median"] == float(np.median(values))
+    assert all(float(r["env_steps"]) >= 400 for r in rows if r["final_eval"] in ("1", "True"))
+
+    reproduce.main(args)  # again: nothing to run
+    out = capsys.readouterr().out
+    assert "toy_terminating cem: done" in out and "started" not in out
+
+
+def _result(env, algo, scores, done=True):
+    values = np.array(scores, float)
+    return {"env": env, "algo": algo, "seeds": len(scores), "done": done, "steps": 1e6,
+            "mean": float(values.mean()), "std": float(values.std()),
+            "median": float(np.median(values)), "device": "NVIDIA H100 80GB HBM3",
+            "run_dir": "/nonexistent"}
+
+
+def test_the_report_puts_the_paper_beside_ours_and_judges_the_claims(tmp_path):
+    results = {
+        ("hopper", "cem_td3"): _result("hopper", "cem_td3", [3000, 3100, 3200]),
+        ("hopper", "td3"): _result("hopper", "td3", [2000, 3000, 4000]),
+        ("hopper", "cem"): _result("hopper", "cem", [1000, 1100, 1200]),
+        ("ant", "cem_td3"): _result("ant", "cem_td3", [1000, 1000]),
+        ("ant", "td3"): _result("ant", "td3", [2000, 2000]),
+        ("ant", "cem"): _result("ant", "cem", [900, 900]),
+    }
+    text = reproduce.report(results, figures=[])
+    hopper = next(line for line in text.splitlines() if line.startswith("| hopper |"))
+    # Table 1 columns: CEM, TD3, multi-actor TD3, CEM-TD3, each ours then the paper's.
+    cells = [c.strip() for c in hopper.strip("|").split("|")][1:]
+    assert cells[0].startswith("1100 ± 82") and cells[1] == "1055 (1.3%), median 1040"
+    assert cells[4] == "pending" and cells[5] == "2056 (20%), median 2376"
+    assert cells[6].startswith("3100 ± 82") and cells[7] == "3613 (2.9%), median 3722"
+    claims = {line.split("**")[1]: line for line in text.splitlines() if line.startswith("- **")}
+    assert "CEM-TD3 >= TD3: holds (3100 vs 3000)" in claims["hopper"]
+    assert "CEM-TD3's spread <= TD3's" in claims["hopper"]
+    assert "CEM-TD3 >> CEM (x1.5): holds" in claims["hopper"]
+    assert "CEM-TD3 >= TD3: does not hold (1000 vs 2000)" in claims["ant"]
+    assert "CEM-TD3 >> CEM (x1.5): does not hold" in claims["ant"]
+    assert "CEM-TD3 >= TD3: pending" in claims["walker2d"]
+    assert "NVIDIA H100 80GB HBM3" in text and "## Table 2" in text
