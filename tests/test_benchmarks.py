@@ -213,3 +213,29 @@ def test_algorithms_reports_why_a_run_failed(tmp_path, capsys):
     assert not row["finished"] and row["exit"] != 0
     assert "no_such_key" in row["error"]
     assert "cem failed" in capsys.readouterr().out
+
+
+def test_bounds_count_the_critic_steps_matmul_work():
+    """benchmarks.bounds: a critic step's FLOPs are at least its matmuls' (hand-counted) and not
+    far above (the elementwise work and Adam are small beside them); the bounds are FLOPs and
+    bytes over the card's peaks."""
+    from conftest import tiny_config
+
+    from benchmarks import bounds
+
+    config = tiny_config(batch_size=64)
+    rows = bounds.rows_for(config, 1, bounds.CARDS["h100"])
+    critic = next(r for r in rows if r["phase"].startswith("critic step"))
+    obs, act, b = 2, 2, config.batch_size
+
+    def macs(sizes):
+        return sum(x * y for x, y in zip(sizes[:-1], sizes[1:], strict=True))
+
+    q = macs([obs + act, *config.critic_hidden, 1])  # one head, one sample
+    pi = macs([obs, *config.actor_hidden, act])
+    # target actions (actor), 2 target heads, 2 heads forward, and their backward (2x forward)
+    matmul_flops = 2 * b * (pi + 2 * q + 2 * q + 2 * 2 * q)
+    flops = critic["MFLOP/step"] * 1e6
+    assert matmul_flops * 0.99 <= flops <= 2.0 * matmul_flops, (flops, matmul_flops)
+    assert critic["fp32_us"] == pytest.approx(flops / 67e12 * 1e6, rel=1e-2, abs=1e-3)
+    assert critic["tf32_us"] < critic["fp32_us"] and critic["kernels"] > 0
