@@ -209,10 +209,9 @@ def test_the_readme_s_install_commands_install_tensorboard_if_it_tells_to_run_it
 
 
 def test_plots_are_git_ignored():
-    if shutil.which("git") is None or not (REPO / ".git").exists():
-        pytest.skip("not a git checkout")
-    result = subprocess.run(["git", "check-ignore", "-q", "plots/toy.png"], cwd=REPO)
-    assert result.returncode == 0
+    """`plots/` (experiments.plot's default output) is in .gitignore, read without git."""
+    patterns = (REPO / ".gitignore").read_text().split()
+    assert any(p.strip("/") == "plots" for p in patterns), patterns
 
 
 # --- plot: comparable runs only -------------------------------------------------------------------
