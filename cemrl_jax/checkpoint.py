@@ -128,11 +128,16 @@ class Checkpointer:
 
         self._ocp = ocp
         self.directory = Path(directory).absolute()
+        # In a run of several processes, this process writes alone (host copies of the whole
+        # state, `distributed.to_host`), without waiting for the others at orbax's barriers.
+        me = jax.process_index()
+        alone = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})
         options = ocp.CheckpointManagerOptions(
             max_to_keep=max_to_keep,
             enable_async_checkpointing=async_save,
             cleanup_tmp_directories=True,  # remove what a killed process left half-written
             create=True,
+            **({"multiprocessing_options": alone} if jax.process_count() > 1 else {}),
         )
         self._manager = ocp.CheckpointManager(
             self.directory, options=options, item_names=("arrays", "meta")

@@ -1,5 +1,9 @@
-"""Seeds over devices: a layer around `make_train` (and the runner's driver) that shards the seed
-axis over a `jax.sharding.Mesh`.
+"""Seeds over devices, a population over devices, and runs over several processes (hosts): a
+layer around `make_train` (and the runner's driver) built on `jax.sharding` and `jax.distributed`.
+
+Seeds (`seed_mesh`, `make_train_sharded`, `train_sharded`) are below; a population
+(`population_mesh`, `constrain_population`, `make_train_over_population`) and several processes
+(`initialize`, `place`, `to_host`) follow it.
 
 Every leaf of a vmapped run has the seeds on its leading axis; here that axis is split over a
 one-dimensional mesh (axis name `SEEDS`) with `NamedSharding(mesh, P("seeds"))`, and `jax.jit`
@@ -31,10 +35,11 @@ from typing import Any
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding
+from jax.sharding import AxisType, Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 SEEDS = "seeds"  # the mesh axis the seeds are sharded over
+POP = "pop"  # the mesh axis a population is sharded over
 AUTO = "auto"
 
 
@@ -111,10 +116,74 @@ def num_seeds_of(tree) -> int:
 
 
 def shard_seeds(tree, mesh: Mesh):
-    """`tree` with every leaf's leading axis sharded over `mesh` (device_put; ValueError if the
-    seeds do not divide evenly)."""
+    """`tree` with every leaf's leading axis sharded over `mesh` (ValueError if the seeds do not
+    divide evenly). In a run of several processes (`initialize`) every process passes the same
+    values (host arrays, or its own device copies) and keeps the shards of its own devices."""
     check_devices(mesh.size, num_seeds_of(tree), len(jax.devices()))
-    return jax.device_put(tree, seed_sharding(mesh))
+    return place(tree, seed_sharding(mesh))
+
+
+def place(tree, sharding: NamedSharding):
+    """`jax.device_put(tree, sharding)`, also onto a mesh spanning several processes: there each
+    process builds its own devices' shards from its copy of the whole value."""
+    if sharding.is_fully_addressable:
+        return jax.device_put(tree, sharding)
+
+    def one(x):
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            data = one(jax.random.key_data(x))
+            return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
+        value = np.asarray(x)
+        return jax.make_array_from_callback(value.shape, sharding, lambda index: value[index])
+
+    return jax.tree.map(one, tree)
+
+
+def to_host(tree):
+    """Host (NumPy) copies of every leaf, whole: `jax.device_get`, or in a run of several
+    processes an all-gather of the shards (every process must call it, and gets the same)."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    def one(x):
+        if not isinstance(x, jax.Array) or x.is_fully_addressable:
+            return jax.device_get(x)
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            data = one(jax.random.key_data(x))
+            return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+    return jax.tree.map(one, tree)
+
+
+# --- several processes (hosts) -----------------------------------------------------------------
+
+
+def initialize(
+    coordinator: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+) -> tuple[int, int]:
+    """Joins this process to a run of several (`jax.distributed.initialize`); (index, count).
+
+    With no arguments JAX detects the cluster (SLURM, Open MPI, Kubernetes and the like) from the
+    environment; otherwise give all three (`coordinator` is `host:port` of process 0, which every
+    process can reach). Call it first, before anything touches a device: afterwards
+    `jax.devices()` lists every process's devices, `seed_mesh` spans them all, and each process
+    runs the same program on its own devices' seeds. On CPUs the processes exchange data through
+    Gloo.
+    """
+    given = [coordinator is not None, num_processes is not None, process_id is not None]
+    if any(given) and not all(given):
+        raise ValueError("coordinator, num_processes and process_id go together (or none of them)")
+    if num_processes is not None and not 0 <= process_id < num_processes:
+        raise ValueError(f"process_id={process_id} must be in [0, num_processes={num_processes})")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPUs only; GPUs use NCCL
+    jax.distributed.initialize(
+        coordinator_address=coordinator, num_processes=num_processes, process_id=process_id
+    )
+    return jax.process_index(), jax.process_count()
 
 
 def sharded_shapes(tree, mesh: Mesh):
@@ -164,3 +233,81 @@ def train_sharded(config, keys: jax.Array, devices: int | str = AUTO) -> tuple[A
     num_devices, _ = choose_devices(devices, int(keys.shape[0]))
     mesh = seed_mesh(num_devices)
     return make_train_sharded(config, mesh)(shard_seeds(keys, mesh))
+
+
+# --- a population over devices -----------------------------------------------------------------
+#
+# Seeds are independent programs (`shard_map` above); a population is not: its individuals share
+# one critic and one replay buffer, and the CEM update ranks all of them. So the population layer
+# leaves the program as it is and lets XLA's SPMD partitioner lay it out, with one hint at each
+# point where the population axis is explicit (`constrain_population`: the sampled population,
+# the play batch and its physics states, the learners and their critic snapshots). Each device
+# then plays and trains its share of the individuals; the critic's blocks, which run one learner
+# after another, and the replay buffer are replicated (every device computes the same critic);
+# the fitness and the transitions are gathered for the CEM update and the buffer.
+
+
+def population_mesh(num_devices: int | None = None, devices=None) -> Mesh:
+    """A one-axis mesh (`POP`) of the first `num_devices` of `devices` (default: all), laid out
+    by the partitioner (`AxisType.Auto`)."""
+    devices = list(jax.devices() if devices is None else devices)
+    num_devices = len(devices) if num_devices is None else num_devices
+    if num_devices > len(devices):
+        check_devices(num_devices, num_devices, len(devices))
+    return Mesh(np.array(devices[:num_devices]), (POP,), axis_types=(AxisType.Auto,))
+
+
+def check_population_devices(num_devices: int, pop_size: int, available: int | None = None):
+    """ValueError (one line) unless `pop_size` individuals divide evenly over `num_devices`."""
+    try:
+        check_devices(num_devices, num_devices, available)
+    except ValueError as e:
+        raise ValueError(f"pop_{e}") from None  # "pop_devices=8 but JAX sees 4 devices (cpu)"
+    if pop_size % num_devices:
+        raise ValueError(
+            f"pop_size={pop_size} does not divide evenly over pop_devices={num_devices}: every "
+            "device plays the same number of individuals"
+        )
+
+
+def constrain_population(tree, axis: int = 0):
+    """`tree` with every leaf's `axis` (the population, or a batch of its episodes) split over the
+    `POP` axis of the mesh being traced under (`jax.set_mesh`); unchanged without one.
+
+    Call it where that axis is explicit, never inside a `jax.vmap` over it (there the axis is
+    hidden and the hint would say "whole on every device"). A length that does not divide evenly
+    (the play batch with its evaluation episodes) is padded by the partitioner.
+    """
+    mesh = jax.sharding.get_abstract_mesh()
+    if mesh.empty or POP not in mesh.axis_names:
+        return tree
+    spec = P(*([None] * axis), POP)
+    return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, spec), tree)
+
+
+def make_train_over_population(config, mesh: Mesh, trainer=None):
+    """`train(keys) -> (state, metrics)`: `jax.vmap(make_train(config))` with every population
+    split over `mesh` (`population_mesh`); the seeds (`keys`' leading axis) stay on every device.
+
+    The result is the unsharded program's up to float32 rounding: the CEM update's sums over the
+    elites and the episodes' physics run in another order once split
+    (tests/test_distributed.py).
+    """
+    from cemrl_jax import core
+    from cemrl_jax.train import make_train
+
+    check_population_devices(mesh.size, config.pop_size, len(jax.devices()))
+    train = make_train(config) if trainer is None else core.make_train(config, trainer)
+    jitted = jax.jit(jax.vmap(train))
+
+    def run(keys):
+        with jax.set_mesh(mesh):
+            return jitted(keys)
+
+    return run
+
+
+def train_population_sharded(config, keys: jax.Array, pop_devices: int) -> tuple[Any, Any]:
+    """`jax.vmap(make_train(config))(keys)` with each population over `pop_devices` devices."""
+    check_population_devices(pop_devices, config.pop_size)
+    return make_train_over_population(config, population_mesh(pop_devices))(keys)

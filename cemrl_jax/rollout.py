@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from cemrl_jax.distributed import constrain_population
 from cemrl_jax.replay import Transition
 
 if TYPE_CHECKING:
@@ -130,7 +131,9 @@ def rollout_batch(
     Returns:
       An `Episode` whose leaves have a leading [batch] axis.
     """
-    states = jax.vmap(env.reset)(keys)
+    # The batch axis over the devices of a population mesh, if traced under one (else no-op).
+    batch_params, step_inputs = constrain_population((batch_params, step_inputs))
+    states = constrain_population(jax.vmap(env.reset)(keys))
     batch = keys.shape[0]
 
     def act(params, obs, inputs_t):
@@ -158,6 +161,7 @@ def rollout_batch(
     # Output buffers, time-major ([episode_length, batch, ...]) so each step writes one slab.
     example = jax.eval_shape(lambda s: transition_of(s, batch_params, 0)[1], states)
     outputs = jax.tree.map(lambda x: jnp.zeros((episode_length, *x.shape), x.dtype), example)
+    outputs = constrain_population(outputs, axis=1)
     mask = jnp.zeros((episode_length, batch), bool)
 
     def running(carry):
@@ -167,6 +171,7 @@ def rollout_batch(
     def body(carry):
         t, states, alive, outputs, mask, overflow = carry
         next_states, transition = transition_of(states, batch_params, t)
+        next_states = constrain_population(next_states)
         outputs = jax.tree.map(lambda buf, x: buf.at[t].set(x), outputs, transition)
         mask = mask.at[t].set(alive)
         overflow = overflow | (alive & jax.vmap(physics_overflow)(next_states))

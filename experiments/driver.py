@@ -47,6 +47,15 @@ class RunOptions:
     # devices the seeds are sharded over (cemrl_jax.distributed): a count that divides num_seeds,
     # or auto (0): every device when num_seeds divides evenly over them, else one
     devices: int | str = "auto"
+    # devices every population is split over (cemrl_jax.distributed.POP; the critic, the buffer
+    # and the seeds stay whole on each): a count that divides pop_size; 1 = one device
+    pop_devices: int = 1
+    # processes (hosts) of one run (cemrl_jax.distributed.initialize): 1 = this process alone;
+    # N with process_id and coordinator; 0 = detected from the cluster (SLURM and the like).
+    # Process 0's run directory holds the run.
+    num_processes: int = 1
+    process_id: int | None = None  # this process's index in [0, num_processes)
+    coordinator: str | None = None  # host:port of process 0, reachable from every process
 
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):
@@ -61,7 +70,7 @@ class RunOptions:
                 raise ValueError(
                     f"{field.name}={value!r} must be of type {kind}, got {type(value).__name__}"
                 )
-        for name in ("num_seeds", "chunk", "keep_checkpoints"):
+        for name in ("num_seeds", "chunk", "keep_checkpoints", "pop_devices"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         if self.seed < 0:
@@ -70,6 +79,38 @@ class RunOptions:
             raise ValueError(f"checkpoint_every={self.checkpoint_every} must be >= 0")
         if self.devices != distributed.AUTO and (isinstance(self.devices, str) or self.devices < 0):
             raise ValueError(f"devices={self.devices!r} must be a count >= 1, or auto (or 0)")
+        if self.num_processes < 0:
+            raise ValueError(f"num_processes={self.num_processes} must be >= 1 (or 0: detect)")
+        several = self.num_processes > 1
+        if several and (self.process_id is None or self.coordinator is None):
+            raise ValueError(
+                f"num_processes={self.num_processes} needs process_id=<0..{self.num_processes - 1}>"
+                " and coordinator=<host:port of process 0> (or num_processes=0 on a cluster that"
+                " JAX detects)"
+            )
+        if several and not 0 <= self.process_id < self.num_processes:
+            raise ValueError(
+                f"process_id={self.process_id} must be in [0, {self.num_processes})"
+            )
+        if self.num_processes != 1 and self.pop_devices > 1:
+            raise ValueError("pop_devices > 1 runs in one process (num_processes=1)")
+        if self.pop_devices > 1 and self.devices not in (distributed.AUTO, 0, 1):
+            raise ValueError(
+                f"devices={self.devices} and pop_devices={self.pop_devices}: shard the seeds or "
+                "the population, not both (devices=1 with pop_devices)"
+            )
+
+    @property
+    def several_processes(self) -> bool:
+        """This run spans several processes (`num_processes` > 1, or 0: detected)."""
+        return self.num_processes != 1
+
+    def join_processes(self) -> None:
+        """`distributed.initialize` for a run of several processes (before JAX starts)."""
+        if self.num_processes == 0:
+            distributed.initialize()
+        elif self.num_processes > 1:
+            distributed.initialize(self.coordinator, self.num_processes, self.process_id)
 
     @property
     def seeds(self) -> list[int]:

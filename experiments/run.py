@@ -42,6 +42,8 @@ from experiments.runner import EXIT_USAGE, Runner  # noqa: E402
 CONFIG_KEYS = tuple(f.name for f in dataclasses.fields(Config))
 RUNNER_KEYS = tuple(f.name for f in dataclasses.fields(RunOptions))
 KNOWN_KEYS = (*CONFIG_KEYS, *RUNNER_KEYS, "resume")
+# Where this process sits in a run of several: given anew by each start, never resumed.
+PROCESS_KEYS = ("num_processes", "process_id", "coordinator")
 
 
 class UsageError(Exception):
@@ -208,7 +210,8 @@ def build(values: dict[str, Any], explicit: list[str]) -> tuple[Config, RunOptio
                 "(start a new run instead)"
             )
         config_values = {**saved["config"], **{k: values[k] for k in changed if k in CONFIG_KEYS}}
-        runner_values = {**saved["runner"], **{k: values[k] for k in changed if k in RUNNER_KEYS}}
+        saved_runner = {k: v for k, v in saved["runner"].items() if k not in PROCESS_KEYS}
+        runner_values = {**saved_runner, **{k: values[k] for k in changed if k in RUNNER_KEYS}}
     config = Config.from_dict(_coerce_ints(config_values, Config))
     options = RunOptions(**_coerce_ints(runner_values, RunOptions))
     return config, options, resume
@@ -239,6 +242,7 @@ def _train(cfg) -> int:
         config, options, resume = build(values, explicit)
         if options.deterministic:
             set_deterministic()
+        options.join_processes()  # before anything touches a device
         run_dir = Path(resume) if resume is not None else Path(hydra_cfg.runtime.output_dir)
         runner = Runner(config, options, run_dir, resume=resume is not None)
     except ValueError as e:

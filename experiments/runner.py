@@ -69,6 +69,7 @@ def run(
     not fit the config.
     """
     setup_logging()
+    options.join_processes()
     runner = Runner(config, options, Path(run_dir), resume)
     return runner.run_and_close()
 
@@ -77,6 +78,9 @@ class Runner:
     """One run: the checks and the restore happen in `__init__`, compiling and training in `run`."""
 
     def __init__(self, config: Config, options: RunOptions, run_dir: Path, resume: bool):
+        # In a run of several processes, each has its own run directory (its config and log);
+        # process 0's holds the run: metrics, checkpoints, policy.
+        self.primary = jax.process_index() == 0
         self.lock = rundir.acquire(run_dir)  # before anything reads or writes the directory
         try:
             self._setup(config, options, run_dir, resume)
@@ -101,7 +105,13 @@ class Runner:
         self.env = self.trainer.env
         self.obs_size = self.trainer.obs_size
         # The seeds' devices (ValueError before compiling if the count breaks the rule).
-        self.num_devices, note = distributed.choose_devices(options.devices, options.num_seeds)
+        self.pop_mesh = None  # the population's mesh (pop_devices > 1), else None
+        if options.pop_devices > 1:
+            distributed.check_population_devices(options.pop_devices, config.pop_size)
+            self.pop_mesh = distributed.population_mesh(options.pop_devices)
+            self.num_devices, note = 1, None
+        else:
+            self.num_devices, note = distributed.choose_devices(options.devices, options.num_seeds)
         if note:
             log.info(note)
         per_device = options.num_seeds // self.num_devices
@@ -109,7 +119,7 @@ class Runner:
         announce(config, self.trainer, self.seeds, self.need, run_dir, options.deterministic)
         self.keys = jax.vmap(jax.random.key)(jnp.asarray(self.seeds, dtype=jnp.uint32))
         self.init = jax.jit(jax.vmap(self.trainer.init))
-        self.checkpointer = open_checkpointer(run_dir, options)
+        self.checkpointer = open_checkpointer(run_dir, options) if self.primary else None
         self.logger: MetricsLogger | None = None
         self.history: list[dict[str, Any]] = []  # every row logged so far (checkpointed with it)
         self.columns: list[str] = []
@@ -122,29 +132,38 @@ class Runner:
         self.clock = GenerationClock()  # measured generation times (for a Ctrl-C's message)
         # the seeds' states, those still training stacked (and sharded over num_devices)
         self.batch = SeedBatch(self.seeds, self.num_devices)
+        if options.several_processes and options.retire_seeds:
+            log.info("several processes: finished seeds stay in the batch (retire_seeds off)")
         try:
             if resume:
                 self._restore()
-            elif self.checkpointer.latest() is not None:
+            elif self.primary and self.checkpointer.latest() is not None:
                 raise ValueError(
                     f"{run_dir} already holds a run; continue it with resume={run_dir}, "
                     "or choose another directory"
                 )
         except BaseException:
-            self.checkpointer.close()
+            if self.checkpointer is not None:
+                self.checkpointer.close()
             raise
 
     # --- setup ---------------------------------------------------------------------------------
 
     def _restore(self) -> None:
+        if self.options.several_processes:
+            return self._restore_from_process_0()
         abstract = jax.eval_shape(self.init, self.keys)
         if self.num_devices > 1:  # restored straight onto this run's devices, whatever saved it
             abstract = distributed.sharded_shapes(abstract, distributed.seed_mesh(self.num_devices))
         restored, changes = restore_run(
             self.run_dir, self.checkpointer, abstract, self.config.to_dict(), self.seeds
         )
-        saved = restored.meta
         self.batch.state = restored.state
+        self._take_restored(restored, changes)
+
+    def _take_restored(self, restored, changes: list[str]) -> None:
+        """The rows, counters and clock of a restored checkpoint."""
+        saved = restored.meta
         self.columns = list(saved["columns"])
         self.history = rows_of(restored.arrays, self.columns)
         for row in self.history:
@@ -157,6 +176,37 @@ class Runner:
             f"({int(self.total_steps.min()):,} steps)"
             + (f"; changed: {', '.join(changes)}" if changes else "")
         )
+
+    def _restore_from_process_0(self) -> None:
+        """Process 0 reads the checkpoint (its run directory); every process gets the state and
+        the counters from it (a broadcast), so no other host needs the files."""
+        from jax.experimental import multihost_utils
+
+        abstract = jax.eval_shape(self.init, self.keys)
+        if self.primary:
+            restored, changes = restore_run(
+                self.run_dir, self.checkpointer, abstract, self.config.to_dict(), self.seeds
+            )
+            self._take_restored(restored, changes)
+            state = restored.state
+        else:  # the structure to receive into
+            state = self.init(self.keys)
+        leaves, treedef = jax.tree.flatten(state)
+        is_key = [jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) for x in leaves]
+        data = [
+            np.asarray(jax.random.key_data(x) if k else x)
+            for x, k in zip(leaves, is_key, strict=True)
+        ]
+        shared = multihost_utils.broadcast_one_to_all(
+            {"leaves": data, "total_steps": self.total_steps, "generation": self.generation}
+        )
+        leaves = [
+            jax.random.wrap_key_data(x, impl=jax.random.key_impl(a)) if k else jnp.asarray(x)
+            for x, k, a in zip(shared["leaves"], is_key, leaves, strict=True)
+        ]
+        self.batch.state = jax.tree.unflatten(treedef, leaves)
+        self.total_steps = np.asarray(shared["total_steps"], np.int64)
+        self.generation = self.last_checkpoint = int(shared["generation"])
 
     def _compile(self):
         start = time.monotonic()
@@ -180,12 +230,19 @@ class Runner:
         self.budget = jnp.asarray(self.config.total_steps, jnp.int32)
         if mesh is not None:
             self.batch.state = distributed.shard_seeds(self.batch.state, mesh)
-            self.budget = jax.device_put(self.budget, distributed.replicated(mesh))
-        return driver.lower(self.batch.state, self.budget).compile()
+            self.budget = distributed.place(self.budget, distributed.replicated(mesh))
+        if self.pop_mesh is None:
+            return driver.lower(self.batch.state, self.budget).compile()
+        # a copy of the state on every device; the program splits each population over them
+        copies = distributed.replicated(self.pop_mesh)
+        self.batch.state, self.budget = jax.device_put((self.batch.state, self.budget), copies)
+        with jax.set_mesh(self.pop_mesh):
+            return driver.lower(self.batch.state, self.budget).compile()
 
     def _retire_finished(self) -> bool:
         """See `SeedBatch.retire_finished`; off with retire_seeds=false."""
-        return self.options.retire_seeds and self.batch.retire_finished(
+        retire = self.options.retire_seeds and not self.options.several_processes
+        return retire and self.batch.retire_finished(
             self.total_steps, self.config.total_steps
         )
 
@@ -215,9 +272,12 @@ class Runner:
 
     def intact_checkpoints(self) -> str:
         """Which checkpoints are complete on disk (a signal handler may call this)."""
+        if self.checkpointer is None:
+            return "process 0 holds the checkpoints"
         return describe_complete(self.checkpointer.directory)
 
     def run(self) -> int:
+        # every process, so that each can resume from its own directory (resume=<it>)
         write_run_config(self.run_dir, self.config, self.options)
         if self.done:  # a resumed run that had finished: nothing to compile
             self._save_policy()
@@ -231,13 +291,13 @@ class Runner:
             names = list(step.out_info[1]) if hasattr(step, "out_info") else []
             names = [n for n in names if n != "active"]
             self.columns = order_columns(["seed", "wall_time", *names]) if names else []
-        if self.columns:
+        if self.columns and self.primary:
             self.logger = self._make_logger()
         self.started = time.monotonic()
         progress = Progress(
             self.config.total_steps,
             self.total_steps.tolist(),
-            self.options.progress,
+            self.options.progress and self.primary,
             start_steps=self.config.start_steps if self.config.uses_critic else None,
         )
         stop = StopRequest(self.clock, self.intact_checkpoints)
@@ -256,15 +316,17 @@ class Runner:
             )
             self.clock.start(learning)
             batch.state, metrics, final, prog = step(batch.state, self.budget)
-            metrics, final, prog = jax.device_get((metrics, final, prog))  # [len(active), chunk]
+            # [len(active), chunk] host copies (every process: a gather of the shards)
+            metrics, final, prog = distributed.to_host((metrics, final, prog))
             self.clock.stop()
             wall = round(self.wall_time, 3)
             rows = batch.rows(metrics, wall) + batch.rows(final, wall)  # final: after its last
-            if self.logger is None:
+            if self.logger is None and self.primary:
                 self.columns = order_columns(list(rows[0]))
                 self.logger = self._make_logger()
-            with rundir.doing("append to", self.run_dir / "metrics.csv"):
-                self.logger.log(rows)
+            if self.primary:
+                with rundir.doing("append to", self.run_dir / "metrics.csv"):
+                    self.logger.log(rows)
             self.total_steps[batch.active] = prog["total_steps"]
             self.generation = int(prog["generation"].max())  # an active seed ran every call
             bad = next((r for r in rows if int(r.get("nonfinite", 0)) != 0), None)
@@ -294,8 +356,9 @@ class Runner:
             self.checkpoint()
         else:  # a resumed run that was already complete: make sure its policy is there
             self._save_policy()
-        with rundir.doing("write checkpoints into", self.checkpointer.directory):
-            self.checkpointer.wait()
+        if self.primary:
+            with rundir.doing("write checkpoints into", self.checkpointer.directory):
+                self.checkpointer.wait()
         if stop.signum is not None:
             log.warning(
                 f"stopped at generation {self.generation} ({int(self.total_steps.min()):,} steps)"
@@ -309,7 +372,11 @@ class Runner:
         log.info(
             f"done: {int(self.total_steps.min()):,} steps, {self.generation} generations in "
             f"{fmt_duration(self.wall_time)}; mean-actor return {final.mean():.4g}{spread}. "
-            f"Evaluate with: python -m experiments.evaluate {self.run_dir}"
+            + (
+                f"Evaluate with: python -m experiments.evaluate {self.run_dir}"
+                if self.primary
+                else "Process 0's run directory holds the run."
+            )
         )
         return EXIT_OK
 
@@ -347,8 +414,11 @@ class Runner:
             "wall_time": self.wall_time,
             "total_steps": [int(x) for x in self.total_steps],
         }
-        state = self.batch.full_state()
-        save_checkpoint(self.checkpointer, self.generation, state, self.history, self.columns, meta)
+        state = distributed.to_host(self.batch.full_state())  # every process takes part
+        if self.primary:
+            save_checkpoint(
+                self.checkpointer, self.generation, state, self.history, self.columns, meta
+            )
         self.last_checkpoint = self.generation
         self._save_policy(state)
         if self.logger is not None:
@@ -364,12 +434,14 @@ class Runner:
                 None if math.isnan(r) else r for r in map(self.returns.get, self.seeds)
             ],
         }
-        state = self.batch.full_state() if state is None else state
-        save_run_policy(self.run_dir, self.config, self.trainer, state, self.seeds, record)
+        state = distributed.to_host(self.batch.full_state()) if state is None else state
+        if self.primary:
+            save_run_policy(self.run_dir, self.config, self.trainer, state, self.seeds, record)
 
     def close(self) -> None:
         try:
-            self.checkpointer.close()
+            if self.checkpointer is not None:
+                self.checkpointer.close()
             if self.logger is not None:
                 self.logger.close()
         finally:

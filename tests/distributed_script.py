@@ -17,6 +17,7 @@ from conftest import host_leaves, tiny_config  # noqa: E402
 from cemrl_jax import distributed, make_train  # noqa: E402
 
 SMALL = dict(total_steps=300, start_steps=60, pop_size=4, num_learners=2, num_elites=2)
+POPULATION = dict(total_steps=600, start_steps=80, num_learners=4, num_elites=4)
 
 
 def keys_of(seeds):
@@ -77,10 +78,77 @@ def check_checkpoint_across_device_counts(directory: str) -> None:
     ck.close()
 
 
+def check_population_over_devices(num_devices: int) -> None:
+    """CEM-TD3 with each population split over `num_devices` devices: the program is partitioned
+    (the play batch's physics states hold pop/devices rows a device), its counters equal the
+    unsharded run's and every float leaf agrees to float32 rounding."""
+    config = tiny_config(**{**POPULATION, "pop_size": 2 * num_devices})
+    keys = keys_of(range(2))
+    mesh = distributed.population_mesh(num_devices)
+    out = distributed.make_train_over_population(config, mesh)(keys)
+    ref = jax.jit(jax.vmap(make_train(config)))(keys)
+    with jax.set_mesh(mesh):  # what each device holds in the rollout loop
+        text = jax.jit(jax.vmap(make_train(config))).lower(keys).compile().as_text()
+    rows = -(-(config.pop_size + config.num_eval_episodes) // num_devices)  # padded share
+    obs = f"f32[2,{rows},{trainer_obs_size(config)}]"
+    assert obs in text, f"no {obs} (2 seeds x a device's share of the play batch) in the program"
+    paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(ref)[0]]
+    for path, a, b in zip(paths, host_leaves(ref), host_leaves(out), strict=True):
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5, equal_nan=True, err_msg=path)
+        else:
+            assert np.array_equal(a, b), path
+    assert int(np.asarray(out[1]["valid"]).sum()) > 8  # several generations, learning included
+
+
+def check_processes(process_id: int, num_processes: int, port: str, out: str) -> None:
+    """One of `num_processes` processes (each with its forced CPU devices) of one run: CEM-TD3's
+    seeds sharded over every process's devices. Process 0 writes the gathered result to `out`
+    (`.npz`), which the test holds against one process."""
+    distributed.initialize(f"localhost:{port}", num_processes, process_id)
+    assert jax.process_count() == num_processes
+    num_seeds = len(jax.devices())  # one seed a device, over both processes
+    config = tiny_config(**SMALL)
+    mesh = distributed.seed_mesh()
+    keys = distributed.shard_seeds(keys_of(range(num_seeds)), mesh)
+    assert not keys.is_fully_addressable  # the other process holds some seeds
+    state, metrics = distributed.to_host(distributed.make_train_sharded(config, mesh)(keys))
+    if process_id == 0:
+        leaves = host_leaves((state, metrics))
+        np.savez(out, *leaves)
+
+
+def check_one_process_matches(out: str, per_device: int, num_seeds: int) -> None:
+    """One process, one device: each device's share of the seeds, bit for bit `out`'s."""
+    config = tiny_config(**SMALL)
+    one = jax.jit(jax.vmap(make_train(config)))
+    keys = keys_of(range(num_seeds))
+    groups = [one(keys[i : i + per_device]) for i in range(0, num_seeds, per_device)]
+    ref = host_leaves(jax.tree.map(lambda *xs: jnp.concatenate(xs), *groups))
+    saved = np.load(out)
+    got = [saved[f"arr_{i}"] for i in range(len(saved.files))]
+    assert len(got) == len(ref)
+    pairs = enumerate(zip(ref, got, strict=True))
+    bad = [i for i, (a, b) in pairs if not np.array_equal(a, b, equal_nan=True)]
+    assert not bad, f"{len(bad)} of {len(ref)} leaves differ from one process"
+
+
+def trainer_obs_size(config) -> int:
+    from cemrl_jax import make_trainer
+
+    return make_trainer(config).obs_size
+
+
 if __name__ == "__main__":
     check = sys.argv[1]
     if check == "seeds":
         check_sharded_equals_groups("cem_td3", 4, 4)
+    elif check == "process":
+        check_processes(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5])
+    elif check == "one_process":
+        check_one_process_matches(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
+    elif check == "population":
+        check_population_over_devices(4)
     elif check == "checkpoint":
         check_checkpoint_across_device_counts(sys.argv[2])
     else:

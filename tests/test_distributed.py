@@ -46,6 +46,44 @@ def test_sharded_seeds_equal_each_device_s_seeds_on_one_device():
     run_script("seeds")
 
 
+def test_a_population_split_over_4_devices_equals_one_device_to_float_rounding():
+    run_script("population")
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        return sock.getsockname()[1]
+
+
+def test_two_processes_as_two_hosts_equal_one_process_bit_for_bit(tmp_path):
+    """Two processes with 2 forced CPU devices each join one run (`distributed.initialize`, a
+    local coordinator): 4 seeds over the 4 devices of both, gathered, equal one process running
+    each device's seed, bit for bit."""
+    out, port = tmp_path / "two_hosts.npz", str(free_port())
+    script = [sys.executable, str(HERE / "distributed_script.py"), "process"]
+    procs = [
+        subprocess.Popen(
+            [*script, str(i), "2", port, str(out)],
+            env=forced_env(2),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    try:
+        logs = [p.communicate(timeout=TIMEOUT)[0] for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    for p, log in zip(procs, logs, strict=True):
+        assert p.returncode == 0 and "ok process" in log, log[-3000:]
+    run_script("one_process", str(out), "1", "4", devices=1)
+
+
 def test_a_sharded_checkpoint_restores_onto_2_and_1_devices_bit_for_bit(tmp_path):
     run_script("checkpoint", str(tmp_path / "checkpoints"))
 
@@ -68,6 +106,14 @@ def test_the_device_rule_in_one_line():
         (["num_seeds=4", "devices=3"], "error: num_seeds=4 does not divide evenly over devices=3"),
         (["num_seeds=4", "devices=8"], "error: devices=8 but JAX sees 4 devices (cpu)"),
         (["devices=abc"], "error: devices='abc' must be a count >= 1, or auto"),
+        (["pop_devices=3"], "error: pop_size=4 does not divide evenly over pop_devices=3"),
+        (["pop_devices=8"], "error: pop_devices=8 but JAX sees 4 devices (cpu)"),
+        (["devices=2", "pop_devices=2"], "error: devices=2 and pop_devices=2: shard the seeds or"),
+        (["num_processes=2"], "error: num_processes=2 needs process_id=<0..1> and coordinator="),
+        (
+            ["num_processes=2", "process_id=2", "coordinator=localhost:1"],
+            "error: process_id=2 must be in [0, 2)",
+        ),
     ],
 )
 def test_bad_device_counts_are_refused_in_one_line_before_compiling(tmp_path, args, message):
@@ -89,22 +135,23 @@ def test_bad_device_counts_are_refused_in_one_line_before_compiling(tmp_path, ar
 
 def test_the_cli_on_2_devices_equals_1_device_to_float_rounding(tmp_path):
     """`devices=2 num_seeds=2` (one seed a device; after the first seed retires the other runs
-    alone) against `devices=1`: the same rows and counters; the floats of the first
+    alone), and `pop_devices=2` (each population split over both), against `devices=1`: the same
+    rows and counters; the floats of the first
     CLOSE_GENERATIONS generations within 1e-4 (the driver compiled for several devices rounds the
     gradients' sums differently on CPU, and training then amplifies the difference)."""
-    import numpy as np
     from conftest import metrics_without_wall_time
 
     runs = {}
-    for devices in (2, 1):
+    for devices in (2, 1, "pop2"):
         run_dir = tmp_path / f"devices{devices}"
+        placement = ["devices=1", "pop_devices=2"] if devices == "pop2" else [f"devices={devices}"]
         result = subprocess.run(
             [
                 sys.executable,
                 "-m",
                 "experiments.run",
                 *CLI_TINY_ARGS,
-                f"devices={devices}",
+                *placement,
                 "tensorboard=false",
                 f"compile_cache={tmp_path / 'cache'}",
                 f"hydra.run.dir={run_dir}",
@@ -117,16 +164,100 @@ def test_the_cli_on_2_devices_equals_1_device_to_float_rounding(tmp_path):
         )
         assert result.returncode == 0, result.stderr
         runs[devices] = metrics_without_wall_time(run_dir)
-    header, *sharded = runs[2]
-    assert runs[1][0] == header
-    one = runs[1][1:]
-    assert len(sharded) == len(one)
+    header, *one = runs[1]
     exact = [header.index(c) for c in ("seed", "generation", "env_steps", "final_eval")]
     generation = header.index("generation")
-    for a, b in zip(sharded, one, strict=True):
-        assert [a[i] for i in exact] == [b[i] for i in exact]
+    # Seeds over devices: every row's counters equal. A split population plays each episode in
+    # another batch shape, so its physics rounds differently too, and on this terminating task
+    # the episode lengths part after some tens of generations: only the first rows compare.
+    for sharded, all_rows in ((runs[2], True), (runs["pop2"], False)):
+        assert sharded[0] == header
+        assert_close_rows(sharded[1:], one, exact, generation, all_rows)
+
+
+def assert_close_rows(sharded, one, exact, generation, all_rows: bool) -> None:
+    import numpy as np
+
+    if all_rows:
+        assert len(sharded) == len(one)
+    for a, b in zip(sharded, one, strict=all_rows):
+        if all_rows or int(a[generation]) <= CLOSE_GENERATIONS:
+            assert [a[i] for i in exact] == [b[i] for i in exact]
         if int(a[generation]) > CLOSE_GENERATIONS:
             continue  # training amplifies the last-bit differences: later rows drift apart
         x = np.array([v or "nan" for v in a], float)
         y = np.array([v or "nan" for v in b], float)
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5, equal_nan=True)
+
+
+def run_processes(args_of, num_processes: int = 2, devices: int = 1) -> None:
+    """`python -m experiments.run` as `num_processes` processes of one run (a local
+    coordinator); `args_of(i)` is process i's arguments."""
+    port = str(free_port())
+    procs = []
+    for i in range(num_processes):
+        placement = [f"num_processes={num_processes}", f"process_id={i}"]
+        procs.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "experiments.run",
+                    *args_of(i),
+                    *placement,
+                    f"coordinator=localhost:{port}",
+                ],
+                cwd=ROOT,
+                env=forced_env(devices),
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
+        )
+    try:
+        logs = [p.communicate(timeout=TIMEOUT)[0] for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    for p, log in zip(procs, logs, strict=True):
+        assert p.returncode == 0, log[-3000:]
+
+
+def test_the_cli_as_two_processes_resumed_equals_one_process_bit_for_bit(tmp_path):
+    """Two processes of one device each (`num_processes=2`), then both resumed with a larger
+    budget (process 0's checkpoint, broadcast), against one process with 2 devices run straight
+    through: process 0's metrics.csv equals it, bit for bit; only process 0 writes the run."""
+    from conftest import metrics_without_wall_time
+
+    common = [*CLI_TINY_ARGS, "tensorboard=false", "compile_cache=null", "retire_seeds=false"]
+    dirs = [tmp_path / f"process{i}" for i in range(2)]
+    run_processes(lambda i: [*common, "total_steps=1500", f"hydra.run.dir={dirs[i]}"])
+    assert (dirs[0] / "checkpoints").is_dir() and (dirs[0] / "policy").is_dir()
+    assert not (dirs[1] / "checkpoints").exists() and not (dirs[1] / "metrics.csv").exists()
+    run_processes(lambda i: [f"resume={dirs[i]}", "total_steps=3000"])
+    one = tmp_path / "one"
+    result = subprocess.run(
+        [sys.executable, "-m", "experiments.run", *common, "devices=2", f"hydra.run.dir={one}"],
+        cwd=ROOT,
+        env=forced_env(2),
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
+    assert result.returncode == 0, result.stderr
+    # The first budget's final evaluations are rows of the resumed run alone (the evaluation
+    # changes no state), and a seed that waited at the first budget logs its later generations
+    # after the other's: per seed, the rest is the uninterrupted run's.
+    header, *rows = metrics_without_wall_time(dirs[0])
+    final, steps = header.index("final_eval"), header.index("env_steps")
+    first = [r for r in rows if r[final] in ("1", "True") and int(r[steps]) < 3000]
+    assert len(first) == 2  # one a seed
+    kept = [r for r in rows if r not in first]
+    ref_header, *ref = metrics_without_wall_time(one)
+    assert header == ref_header
+    seed, generation = header.index("seed"), header.index("generation")
+
+    def by_seed(table):
+        return sorted(table, key=lambda r: (int(r[seed]), int(r[generation]), r[final]))
+
+    assert by_seed(kept) == by_seed(ref)

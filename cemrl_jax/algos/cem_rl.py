@@ -54,6 +54,7 @@ from cemrl_jax.algos import AlgoSpec, register
 from cemrl_jax.algos.gradient_schedule import gradient_phase
 from cemrl_jax.config import VARIANTS, Config
 from cemrl_jax.core import Metrics, Trainer, broadcast, concat, take
+from cemrl_jax.distributed import constrain_population
 from cemrl_jax.networks import Actor
 from cemrl_jax.rollout import Episode
 from cemrl_jax.td3 import CriticState
@@ -224,7 +225,8 @@ def make_trainer(config: Config) -> Trainer:
         # key_mix: its own stream (not derived from key_ask, which cem.ask splits: fold_in(k, i)
         # can equal split(k, n)[i]).
         key, key_ask, key_grad, key_play, key_mix = jax.random.split(state.key, 5)
-        pop_params = cem.ask(key_ask, state.cem)  # every leaf [pop_size, ...]
+        # every leaf [pop_size, ...], split over a population mesh's devices if there is one
+        pop_params = constrain_population(cem.ask(key_ask, state.cem))
         critic, buffer, metrics, pop_active = state.critic, state.replay, {}, None
         if mixing:
             pop_params, reused, old_fitness = mix_population(

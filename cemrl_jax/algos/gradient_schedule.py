@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from cemrl_jax import replay
 from cemrl_jax.config import Config
 from cemrl_jax.core import Metrics, Params, fori_loop
+from cemrl_jax.distributed import constrain_population
 from cemrl_jax.td3 import TD3, CriticState
 
 
@@ -108,6 +109,8 @@ def gradient_phase(
     critic, (snapshots, critic_losses) = jax.lax.scan(
         one_critic_block, critic, (jax.random.split(key_critic, num_learners), learners)
     )  # snapshots: every leaf [num_learners, num_critics, ...]
+    # The actor blocks over a population mesh's devices, if there is one (else no-op).
+    learners, snapshots = constrain_population((learners, snapshots))
     trained, actor_losses = jax.vmap(
         lambda k, a, c: actor_block(td3, config, k, a, c, buffer, actor_steps, max_actor_steps)
     )(jax.random.split(key_actor, num_learners), learners, snapshots)
