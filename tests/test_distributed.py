@@ -40,6 +40,41 @@ def run_script(*args: str, devices: int = 4) -> None:
     assert f"ok {args[0]}" in result.stdout
 
 
+def cli(args: list[str], devices: int) -> subprocess.CompletedProcess:
+    """`python -m experiments.run *args` with `devices` forced CPU devices."""
+    return subprocess.run(
+        [sys.executable, "-m", "experiments.run", *args],
+        cwd=ROOT,
+        env=forced_env(devices),
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
+
+
+def run_together(commands: list[list[str]], devices: int) -> None:
+    """The processes `commands` at once (one run of several), each with `devices` forced CPU
+    devices; each must exit 0."""
+    procs = [
+        subprocess.Popen(
+            command,
+            cwd=ROOT,
+            env=forced_env(devices),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for command in commands
+    ]
+    try:
+        logs = [p.communicate(timeout=TIMEOUT)[0] for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    for p, log in zip(procs, logs, strict=True):
+        assert p.returncode == 0, log[-3000:]
+
+
 def test_sharded_seeds_equal_each_device_s_seeds_on_one_device():
     """CEM-TD3, 4 seeds over 4 CPU devices: every leaf of the final state and of the metrics, per
     seed, bit for bit what one device gives each device's seeds."""
@@ -64,23 +99,7 @@ def test_two_processes_as_two_hosts_equal_one_process_bit_for_bit(tmp_path):
     each device's seed, bit for bit."""
     out, port = tmp_path / "two_hosts.npz", str(free_port())
     script = [sys.executable, str(HERE / "distributed_script.py"), "process"]
-    procs = [
-        subprocess.Popen(
-            [*script, str(i), "2", port, str(out)],
-            env=forced_env(2),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        for i in range(2)
-    ]
-    try:
-        logs = [p.communicate(timeout=TIMEOUT)[0] for p in procs]
-    finally:
-        for p in procs:
-            p.kill()
-    for p, log in zip(procs, logs, strict=True):
-        assert p.returncode == 0 and "ok process" in log, log[-3000:]
+    run_together([[*script, str(i), "2", port, str(out)] for i in range(2)], devices=2)
     run_script("one_process", str(out), "1", "4", devices=1)
 
 
@@ -117,16 +136,7 @@ def test_the_device_rule_in_one_line():
     ],
 )
 def test_bad_device_counts_are_refused_in_one_line_before_compiling(tmp_path, args, message):
-    run_dir = tmp_path / "run"
-    command = [sys.executable, "-m", "experiments.run", *CLI_TINY_ARGS, *args]
-    result = subprocess.run(
-        [*command, f"hydra.run.dir={run_dir}"],
-        cwd=ROOT,
-        env=forced_env(4),
-        capture_output=True,
-        text=True,
-        timeout=TIMEOUT,
-    )
+    result = cli([*CLI_TINY_ARGS, *args, f"hydra.run.dir={tmp_path / 'run'}"], devices=4)
     assert result.returncode == 2, result.stderr
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith(message), result.stderr
@@ -145,23 +155,14 @@ def test_the_cli_on_2_devices_equals_1_device_to_float_rounding(tmp_path):
     for devices in (2, 1, "pop2"):
         run_dir = tmp_path / f"devices{devices}"
         placement = ["devices=1", "pop_devices=2"] if devices == "pop2" else [f"devices={devices}"]
-        result = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "experiments.run",
-                *CLI_TINY_ARGS,
-                *placement,
-                "tensorboard=false",
-                f"compile_cache={tmp_path / 'cache'}",
-                f"hydra.run.dir={run_dir}",
-            ],
-            cwd=ROOT,
-            env=forced_env(2),
-            capture_output=True,
-            text=True,
-            timeout=TIMEOUT,
-        )
+        args = [
+            *CLI_TINY_ARGS,
+            *placement,
+            "tensorboard=false",
+            f"compile_cache={tmp_path / 'cache'}",
+            f"hydra.run.dir={run_dir}",
+        ]
+        result = cli(args, devices=2)
         assert result.returncode == 0, result.stderr
         runs[devices] = metrics_without_wall_time(run_dir)
     header, *one = runs[1]
@@ -194,33 +195,10 @@ def run_processes(args_of, num_processes: int = 2, devices: int = 1) -> None:
     """`python -m experiments.run` as `num_processes` processes of one run (a local
     coordinator); `args_of(i)` is process i's arguments."""
     port = str(free_port())
-    procs = []
-    for i in range(num_processes):
-        placement = [f"num_processes={num_processes}", f"process_id={i}"]
-        procs.append(
-            subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "experiments.run",
-                    *args_of(i),
-                    *placement,
-                    f"coordinator=localhost:{port}",
-                ],
-                cwd=ROOT,
-                env=forced_env(devices),
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
-            )
-        )
-    try:
-        logs = [p.communicate(timeout=TIMEOUT)[0] for p in procs]
-    finally:
-        for p in procs:
-            p.kill()
-    for p, log in zip(procs, logs, strict=True):
-        assert p.returncode == 0, log[-3000:]
+    run = [sys.executable, "-m", "experiments.run"]
+    placement = [f"num_processes={num_processes}", f"coordinator=localhost:{port}"]
+    commands = [[*run, *args_of(i), *placement, f"process_id={i}"] for i in range(num_processes)]
+    run_together(commands, devices)
 
 
 def test_the_cli_as_two_processes_resumed_equals_one_process_bit_for_bit(tmp_path):
@@ -236,14 +214,7 @@ def test_the_cli_as_two_processes_resumed_equals_one_process_bit_for_bit(tmp_pat
     assert not (dirs[1] / "checkpoints").exists() and not (dirs[1] / "metrics.csv").exists()
     run_processes(lambda i: [f"resume={dirs[i]}", "total_steps=3000"])
     one = tmp_path / "one"
-    result = subprocess.run(
-        [sys.executable, "-m", "experiments.run", *common, "devices=2", f"hydra.run.dir={one}"],
-        cwd=ROOT,
-        env=forced_env(2),
-        capture_output=True,
-        text=True,
-        timeout=TIMEOUT,
-    )
+    result = cli([*common, "devices=2", f"hydra.run.dir={one}"], devices=2)
     assert result.returncode == 0, result.stderr
     # The first budget's final evaluations are rows of the resumed run alone (the evaluation
     # changes no state), and a seed that waited at the first budget logs its later generations
