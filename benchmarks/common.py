@@ -125,12 +125,16 @@ def write_json(path: str | None, payload: dict) -> None:
 
 
 def parse_overrides(pairs) -> dict:
-    """`["episode_length=100", "actor_hidden=[64,64]"]` -> typed Config overrides."""
+    """`["episode_length=100", "actor_hidden=[64,64]", "flat_optimizer=true"]` -> typed Config
+    overrides (true/false as on the command line of `experiments.run`)."""
     import ast
 
     out = {}
     for pair in pairs:
         key, _, value = pair.partition("=")
+        if value.lower() in ("true", "false"):
+            out[key] = value.lower() == "true"
+            continue
         try:
             out[key] = ast.literal_eval(value)
         except (ValueError, SyntaxError):

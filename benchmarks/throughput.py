@@ -233,6 +233,8 @@ def make_parser() -> argparse.ArgumentParser:
                         help="num_seeds of the per-phase breakdown (each vmapped over seeds)")
     parser.add_argument("--no-phases", action="store_true")
     parser.add_argument("--no-baseline", action="store_true")
+    parser.add_argument("--no-floors", action="store_true",
+                        help="skip the measured floors (rows then have no x_floor)")
     return parser
 
 
@@ -247,15 +249,16 @@ def main(argv=None):
         config = Config(env=name, backend=args.backend, loop_unroll=args.loop_unroll, **overrides)
         env = env_from_config(config)
         floors = {}
-        for n in sorted({*seeds, *phase_seeds}):
+        for n in () if args.no_floors else sorted({*seeds, *phase_seeds}):
             floors[n] = measured_floors(config, env, n)
             print({"env": name, "floor_seeds": n,  # printed now: kept if the job is stopped
                    **{k.replace("_s", "_floor_s"): v for k, v in floors[n].items()}}, flush=True)
         for num_seeds in seeds:
             r = end_to_end(config, num_seeds, args.generations)
-            floor_gen = sum(floors[num_seeds].values())
+            floor_gen = sum(floors[num_seeds].values()) if num_seeds in floors else None
             rows.append({"env": name, "seeds": num_seeds, "pop": config.pop_size, **r,
-                         "gen_floor_s": floor_gen, "x_floor": r["gen_s"] / floor_gen})
+                         "gen_floor_s": floor_gen,
+                         "x_floor": r["gen_s"] / floor_gen if floor_gen else None})
             print(rows[-1], flush=True)
         if not args.no_baseline:
             b = baseline(config)
@@ -272,7 +275,7 @@ def main(argv=None):
             row = {"env": name, "seeds": num_seeds, "pop": config.pop_size}
             for k, v in p.items():
                 row[k] = v
-                if k in floors[num_seeds]:
+                if k in floors.get(num_seeds, {}):
                     row[k.replace("_s", "_x_floor")] = v / floors[num_seeds][k]
             phase_rows.append(row)
             print(row, flush=True)

@@ -23,6 +23,7 @@ VARIANTS = ("importance_mixing", "action_noise")
 WEIGHTS = ("log", "uniform")
 VAR_SCALES = ("reference", "paper")
 ACTIVATIONS = ("tanh", "relu")
+MATMUL_PRECISIONS = ("default", "float32")  # see Config.matmul_precision
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -63,6 +64,10 @@ class Config:
     critic_hidden: tuple[int, ...] = (400, 300)  # hidden layer sizes of each critic
     actor_activation: str = "tanh"  # hidden activation of the actor: tanh | relu
     layer_norm: bool = False  # LayerNorm after each hidden linear layer (actor and critic)
+    # Matmuls of every network: default = JAX's choice (TF32 tensor cores on NVIDIA Ampere and
+    # newer, H100/H200 included; exact float32 on CPU) | float32 = exact float32 everywhere, as
+    # the reference's PyTorch (TF32 matmuls off by default since PyTorch 1.12).
+    matmul_precision: str = "default"
     # --- TD3 ----------------------------------------------------------------------------------
     actor_lr: float = 1e-3  # Adam learning rate of the learners (a fresh Adam each generation)
     critic_lr: float = 1e-3  # Adam learning rate of the shared critic
@@ -308,6 +313,10 @@ def _check_values(c: Config) -> None:
     _require(
         c.actor_activation in ACTIVATIONS,
         f"actor_activation={c.actor_activation!r} must be one of {ACTIVATIONS}",
+    )
+    _require(
+        c.matmul_precision in MATMUL_PRECISIONS,
+        f"matmul_precision={c.matmul_precision!r} must be one of {MATMUL_PRECISIONS}",
     )
     _require(len(c.actor_hidden) >= 1, "actor_hidden must have at least one layer")
     _require(len(c.critic_hidden) >= 1, "critic_hidden must have at least one layer")

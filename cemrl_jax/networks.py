@@ -6,7 +6,8 @@ len(hidden) -> Linear -> 1. The twins are one `nn.vmap`ped module, so both run a
 matmul and their parameters carry a leading `[num_critics]` axis.
 
 Initialisation is PyTorch's `nn.Linear` default, which the reference relies on: weights and biases
-uniform in +-1/sqrt(fan_in).
+uniform in +-1/sqrt(fan_in). `precision` is that of every matmul (`Config.matmul_precision`): None
+is JAX's default (TF32 on recent NVIDIA GPUs), "float32" exact float32.
 """
 
 from __future__ import annotations
@@ -29,17 +30,23 @@ def _uniform_fan_in(fan_in: int):
     return init
 
 
+def matmul_precision(name: str) -> str | None:
+    """`Config.matmul_precision` -> the `precision` of `jnp.matmul` (None: JAX's default)."""
+    return None if name == "default" else name
+
+
 class TorchDense(nn.Module):
     """`nn.Dense` with PyTorch's default `nn.Linear` initialisation."""
 
     features: int
+    precision: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         fan_in = x.shape[-1]
         kernel = self.param("kernel", _uniform_fan_in(fan_in), (fan_in, self.features))
         bias = self.param("bias", _uniform_fan_in(fan_in), (self.features,))
-        return x @ kernel + bias
+        return jnp.matmul(x, kernel, precision=self.precision) + bias
 
 
 class MLP(nn.Module):
@@ -47,6 +54,7 @@ class MLP(nn.Module):
     out_size: int
     activation: str  # "tanh" | "relu" | "leaky_relu"
     layer_norm: bool = False
+    precision: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -54,11 +62,11 @@ class MLP(nn.Module):
             self.activation
         ]
         for size in self.hidden:
-            x = TorchDense(size)(x)
+            x = TorchDense(size, self.precision)(x)
             if self.layer_norm:
                 x = nn.LayerNorm()(x)
             x = act(x)
-        return TorchDense(self.out_size)(x)
+        return TorchDense(self.out_size, self.precision)(x)
 
 
 class Actor(nn.Module):
@@ -69,10 +77,12 @@ class Actor(nn.Module):
     activation: str = "tanh"
     layer_norm: bool = False
     max_action: float = 1.0
+    precision: str | None = None
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
-        x = MLP(self.hidden, self.action_size, self.activation, self.layer_norm)(obs)
+        x = MLP(self.hidden, self.action_size, self.activation, self.layer_norm,
+                self.precision)(obs)
         return self.max_action * jnp.tanh(x)
 
 
@@ -82,6 +92,7 @@ class Critic(nn.Module):
     hidden: Sequence[int] = (400, 300)
     num_critics: int = 2
     layer_norm: bool = False
+    precision: str | None = None
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -93,7 +104,7 @@ class Critic(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        q = ensemble(self.hidden, 1, "leaky_relu", self.layer_norm)(
+        q = ensemble(self.hidden, 1, "leaky_relu", self.layer_norm, self.precision)(
             jnp.concatenate([obs, action], axis=-1)
         )
         return q[..., 0]
@@ -105,6 +116,7 @@ def make_actor(config: Config, action_size: int) -> Actor:
         hidden=config.actor_hidden,
         activation=config.actor_activation,
         layer_norm=config.layer_norm,
+        precision=matmul_precision(config.matmul_precision),
     )
 
 
@@ -113,4 +125,5 @@ def make_critic(config: Config) -> Critic:
         hidden=config.critic_hidden,
         num_critics=2 if config.twin_critic else 1,
         layer_norm=config.layer_norm,
+        precision=matmul_precision(config.matmul_precision),
     )

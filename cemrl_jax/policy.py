@@ -70,6 +70,7 @@ def save_policy(
             "activation": actor.activation,
             "layer_norm": bool(actor.layer_norm),
             "max_action": float(actor.max_action),
+            "precision": actor.precision,
         },
         "seeds": sorted(int(s) for s in params_by_seed),
     }
@@ -118,5 +119,6 @@ def load_policy(
         activation=arch["activation"],
         layer_norm=arch["layer_norm"],
         max_action=arch["max_action"],
+        precision=arch.get("precision"),  # absent in policies written before it was stored
     )
     return Policy(actor, jax.tree.map(jnp.asarray, params), seed, info)

@@ -7,7 +7,8 @@
 Each curve is the return of the mean actor against counted environment steps (`eval_env_steps`:
 the steps at which that actor was formed) over the seeds of comparable runs: runs are grouped by
 their whole config apart from the seed (algorithm, environment, budget, every hyper-parameter;
-the options that never change results, `loop_unroll` and `flat_optimizer`, aside), so runs of
+the options that never change results, `loop_unroll`, `flat_optimizer` and `presample_draws`,
+aside), so runs of
 another budget or setting become curves of their own instead of extra seeds. A curve shows the
 mean over seeds with a 68% confidence band (mean ± one standard error) and the median dotted;
 `--by` names the keys its label shows (the keys in which curves of the same label differ are
@@ -36,7 +37,7 @@ import yaml
 RUN_FILES = ("config.yaml", "metrics.csv")
 EXIT_USAGE, EXIT_IO = 2, 4
 # Config keys that never change what is computed (beyond float rounding): not a reason to split.
-SAME_RESULTS = ("loop_unroll", "flat_optimizer", "max_generations")
+SAME_RESULTS = ("loop_unroll", "flat_optimizer", "presample_draws", "max_generations")
 
 
 @dataclasses.dataclass

@@ -57,9 +57,10 @@ def test_exclusive_without_a_lock_file_is_a_no_op(monkeypatch):
 
 def test_parse_overrides_types_values():
     assert parse_overrides(["episode_length=200", "actor_hidden=[64,64]", "env=hopper",
-                            "flat_optimizer=True", "actor_lr=3e-4"]) == {
+                            "flat_optimizer=True", "actor_lr=3e-4", "presample_draws=true",
+                            "layer_norm=False"]) == {
         "episode_length": 200, "actor_hidden": [64, 64], "env": "hopper",
-        "flat_optimizer": True, "actor_lr": 3e-4,
+        "flat_optimizer": True, "actor_lr": 3e-4, "presample_draws": True, "layer_norm": False,
     }
 
 

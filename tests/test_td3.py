@@ -117,10 +117,13 @@ def test_numpy_networks_match_flax():
     actor, critic = make_actor(TD3_CONFIG, ACT), make_critic(TD3_CONFIG)
     batch = make_batch(1)
     pi = jax.jit(actor.apply)(actor_params, batch.obs)
-    np.testing.assert_allclose(pi, np_actor(actor_params, batch.obs), rtol=1e-5)
+    # float32 against float64: atol for outputs near 0 (an action of 3e-3 is off by 5e-8 on
+    # some CPUs, where XLA's matmul kernels sum in another order)
+    np.testing.assert_allclose(pi, np_actor(actor_params, batch.obs), rtol=1e-5, atol=1e-7)
     q = jax.jit(critic.apply)(critic_params, batch.obs, batch.action)
     assert q.shape == (2, BATCH)
-    np.testing.assert_allclose(q, np_critic(critic_params, batch.obs, batch.action), rtol=1e-5)
+    np.testing.assert_allclose(q, np_critic(critic_params, batch.obs, batch.action), rtol=1e-5,
+                               atol=1e-7)
     assert not np.allclose(q[0], q[1])  # two independent twins
 
 
@@ -299,3 +302,46 @@ def test_probe_constant_reward_gives_q_of_the_geometric_series(twin_critic, done
     q = jax.jit(make_critic(config).apply)(state.params, data.obs, data.action)  # [critics, num]
     assert abs(float(q.mean()) - expected) < 0.02
     np.testing.assert_allclose(q, expected, atol=0.1)
+
+
+def _dot_precisions(fn, *args) -> list:
+    """The `precision` of every dot_general in the jaxpr of `fn(*args)`, nested jaxprs included."""
+    found = []
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                found.append(eqn.params["precision"])
+            for value in eqn.params.values():
+                for sub in value if isinstance(value, (list, tuple)) else (value,):
+                    if hasattr(sub, "jaxpr"):  # ClosedJaxpr
+                        walk(sub.jaxpr)
+                    elif hasattr(sub, "eqns"):
+                        walk(sub)
+
+    walk(jax.make_jaxpr(fn)(*args).jaxpr)
+    return found
+
+
+def test_matmul_precision_float32_reaches_every_matmul_forward_and_backward():
+    """`matmul_precision=float32` asks for HIGHEST on every dot of the actor and critic losses
+    (their gradients included); `default` leaves JAX's choice (None). On the CPU, whose default
+    is exact float32 already, both give the same bits."""
+    td3_default, actor_params, critic_params, target_params = setup(TD3_CONFIG)
+    exact = TD3_CONFIG.replace(matmul_precision="float32")
+    td3_exact = make_td3(exact, make_actor(exact, ACT), make_critic(exact))
+    batch = make_batch(1)
+    highest = (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)
+    losses = {}
+    for name, td3, expected in (("default", td3_default, None), ("float32", td3_exact, highest)):
+        actor_grad = jax.grad(lambda p, td3=td3: td3.actor_loss(p, critic_params, batch))
+        precisions = _dot_precisions(actor_grad, actor_params)
+        # forward: 3 actor + 3 critic layers; backward: the critic's input grads, the actor's
+        # input and weight grads
+        assert len(precisions) >= 10
+        assert all(p == expected for p in precisions), (name, set(map(str, precisions)))
+        losses[name] = jax.jit(jax.value_and_grad(td3.actor_loss))(
+            actor_params, critic_params, batch)
+    with pytest.raises(ValueError, match="matmul_precision='tf32' must be one of"):
+        TD3_CONFIG.replace(matmul_precision="tf32")
+    jax.tree.map(np.testing.assert_array_equal, losses["default"], losses["float32"])
