@@ -8,7 +8,10 @@ seeds vmapped in one program, 1M counted steps). Each run is one
 runner writes a checkpoint) is resumed by the next call, so a 1M-step run finishes over several
 calls on the same machine. After every run, `--results/<env>-<algo>.json` holds its final scores
 per seed, mean, std and median, each seed's curve, the card, the commit, compile and training
-seconds.
+seconds, and `--results/<env>-<algo>/` a copy of the run's `config.yaml` and `metrics.csv`, from
+which the report draws its figures (run directories need not travel). Each environment's runs get
+its `ENV_SETTINGS` (swimmer: `backend=generalized`; hopper, halfcheetah, walker2d:
+`solver_ls_iterations=10`); a `--set` of the same key wins.
 
     python -m benchmarks.reproduce --stage 1 --deadline 540         # CEM-TD3 and CEM, 5 envs
     python -m benchmarks.reproduce --stage 2                          # TD3
@@ -28,6 +31,7 @@ import csv
 import datetime
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -38,6 +42,7 @@ import yaml
 
 from benchmarks.algorithms import _tail, _wait, saved_run, summarize
 
+CURVE_FILES = ("config.yaml", "metrics.csv")  # what experiments.plot reads of a run directory
 ENVS = ("halfcheetah", "hopper", "walker2d", "swimmer", "ant")
 # The paper's order of work: what the speed work lets us afford first.
 STAGES = {
@@ -74,6 +79,16 @@ PAPER = {
                  "ant": (2170, "52%", 3574)},
 }
 FAR_BETTER = 1.5  # "CEM-TD3 >> CEM": at least this ratio of mean final scores
+# Settings every run of an environment gets (a `--set` of the same key wins). Swimmer exists on
+# Brax's generalized backend only. Hopper, halfcheetah and walker2d load MJX's solver with their
+# XML's 50 line-search iterations; 10 is 2.2-2.9x faster and as close to a converged solver on
+# every state checked (benchmarks/RESULTS.md, `benchmarks.mjx_solver`).
+ENV_SETTINGS = {
+    "swimmer": {"backend": "generalized"},
+    "hopper": {"solver_ls_iterations": 10},
+    "halfcheetah": {"solver_ls_iterations": 10},
+    "walker2d": {"solver_ls_iterations": 10},
+}
 
 
 # --- running ------------------------------------------------------------------------------------
@@ -101,17 +116,30 @@ def is_done(run_dir: Path, seeds: int) -> bool:
     return len(finals) >= seeds
 
 
+def settings(args, env: str) -> dict:
+    """key -> value of what a run of `env` sets beyond env/algo/seeds/budget: the environment's
+    `ENV_SETTINGS`, then `--set` (which wins)."""
+    given = {k: yaml.safe_load(v) for k, _, v in (p.partition("=") for p in args.set)}
+    return {**ENV_SETTINGS.get(env, {}), **given}
+
+
+def _override(key: str, value) -> str:
+    """`key=value` as the runner's command line reads it (YAML, lists without spaces)."""
+    text = yaml.safe_dump(value, default_flow_style=True, width=10**6).strip()
+    return f"{key}={text.removesuffix('...').strip().replace(', ', ',')}"
+
+
 def command(args, env: str, algo: str, run_dir: Path) -> list[str]:
     """The runner's command line for one run: fresh, or `resume=` if it holds a checkpoint."""
+    extra = settings(args, env)
     expected = {"env": env, "algo": algo, "num_seeds": args.seeds,
-                "total_steps": args.total_steps,
-                **{k: yaml.safe_load(v) for k, _, v in (p.partition("=") for p in args.set)}}
+                "total_steps": args.total_steps, **extra}
     if saved_run(str(run_dir), expected):
         return [sys.executable, "-m", "experiments.run", f"resume={run_dir}"]
     return [sys.executable, "-m", "experiments.run", f"env={env}", f"algo={algo}",
             f"num_seeds={args.seeds}", f"total_steps={args.total_steps}", "progress=false",
             "tensorboard=false", f"checkpoint_every={args.checkpoint_every}",
-            f"hydra.run.dir={run_dir}", *args.set]
+            f"hydra.run.dir={run_dir}", *(_override(k, v) for k, v in extra.items())]
 
 
 def collect(args, env: str, algo: str, run_dir: Path) -> dict:
@@ -121,9 +149,18 @@ def collect(args, env: str, algo: str, run_dir: Path) -> dict:
     summary = summarize(str(run_dir))
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip() or None
+    out = Path(args.results)
+    # The curves travel with the results: a copy of the run's config and metrics (small), from
+    # which the report draws its figures on any machine.
+    copy = out / f"{env}-{algo}"
+    copy.mkdir(parents=True, exist_ok=True)
+    for name in CURVE_FILES:
+        if (run_dir / name).is_file():
+            shutil.copyfile(run_dir / name, copy / name)
     result = {
         "env": env, "algo": algo, "seeds": len(scores), "total_steps": args.total_steps,
-        "set": list(args.set), "done": is_done(run_dir, args.seeds),
+        "set": [_override(k, v) for k, v in settings(args, env).items()],
+        "done": is_done(run_dir, args.seeds),
         "final_scores": scores,
         "mean": float(values.mean()) if len(values) else None,
         "std": float(values.std()) if len(values) else None,
@@ -133,8 +170,6 @@ def collect(args, env: str, algo: str, run_dir: Path) -> dict:
         "steps": summary.get("steps"), "commit": commit,
         "date": datetime.date.today().isoformat(), "run_dir": str(run_dir),
     }
-    out = Path(args.results)
-    out.mkdir(parents=True, exist_ok=True)
     (out / f"{env}-{algo}.json").write_text(json.dumps(result, indent=1))
     return result
 
@@ -185,7 +220,31 @@ def _ours(r: dict | None) -> str:
     spread = r["std"] / abs(r["mean"]) if r["mean"] else float("nan")
     done = "" if r["done"] else f", stopped at {r['steps']:,.0f} steps"
     return (f"{r['mean']:.0f} ± {r['std']:.0f} ({spread:.1%}), median {r['median']:.0f} "
-            f"[{r['seeds']} seeds{done}]")
+            f"[{r['seeds']} seeds, {card(r.get('device'))}{done}]")
+
+
+def card(device: str | None) -> str:
+    """A short name of the device a run ran on: "H100 80GB HBM3", "CPU", "?"."""
+    if not device:
+        return "?"
+    return "CPU" if device.lower().startswith("cpu") else device.removeprefix("NVIDIA ")
+
+
+def _seconds(value) -> str:
+    return "—" if value is None else f"{float(value):.0f}"
+
+
+def runs_table(results: dict) -> list[str]:
+    """One row per run: where and how it ran (settings beyond env/algo/seeds/budget)."""
+    rows = ["| environment | algorithm | seeds | card | settings | compile s | train s | "
+            "counted steps | commit | date |", "|" + " --- |" * 10]
+    for (env, algo), r in sorted(results.items()):
+        steps = "—" if r.get("steps") is None else f"{r['steps']:,.0f}"
+        rows.append(f"| {env} | {NAMES.get(algo, algo)} | {r['seeds']} | {card(r.get('device'))} "
+                    f"| {' '.join(r.get('set') or []) or '—'} | {_seconds(r.get('compile_s'))} | "
+                    f"{_seconds(r.get('train_s'))} | {steps} | {r.get('commit') or '—'} | "
+                    f"{r.get('date') or '—'} |")
+    return rows
 
 
 def _paper(algo: str, env: str) -> str:
@@ -246,16 +305,33 @@ def report(results: dict, figures: list[str]) -> str:
     out += ["", "## The paper's claims, per environment", ""]
     for env in ENVS:
         out.append(f"- **{env}**: " + "; ".join(orderings(results, env)))
+    if results:
+        out += ["", "## Runs", "",
+                "Counted steps: the mean over seeds of the last row (a seed's last generation "
+                "crosses the budget). Settings: `key=value` given to the runner beyond the "
+                "environment, algorithm, seeds and budget.", "", *runs_table(results)]
     if figures:
         out += ["", "## Learning curves", ""]
         out += [f"![{Path(f).stem}]({f})" for f in figures]
     return "\n".join(out) + "\n"
 
 
+def curve_dirs(folder: Path, results: dict) -> list[str]:
+    """Per run, the results folder's copy of its config and metrics (else its run directory)."""
+    dirs = []
+    for (env, algo), r in sorted(results.items()):
+        copy = folder / f"{env}-{algo}"
+        if all((copy / name).is_file() for name in CURVE_FILES):
+            dirs.append(str(copy))
+        elif Path(r["run_dir"]).exists():
+            dirs.append(r["run_dir"])
+    return dirs
+
+
 def write_report(args) -> Path:
     results = load_results(Path(args.results))
     figures = []
-    run_dirs = sorted({r["run_dir"] for r in results.values() if Path(r["run_dir"]).exists()})
+    run_dirs = curve_dirs(Path(args.results), results)
     if run_dirs and not args.no_figures:
         from experiments import plot
 

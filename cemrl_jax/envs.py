@@ -15,6 +15,10 @@ Physics on `mjx`: `physics="jax"` (the default) steps MJX's JAX implementation, 
 the `warp-lang` package), keeping Brax's reset, reward and observation code: only the pipeline's
 `init`/`step` change (`WarpPipeline`). `benchmarks/physics.py` measures both, speed and the
 per-step state difference.
+
+Brax 0.14.2's fluid forces (swimmer's viscosity, generalized backend) call `jnp.clip(x,
+a_min=...)`, a keyword JAX no longer has: every swimmer step raised a TypeError. `make_env` gives
+`brax.fluid` a `jax.numpy` whose `clip` also takes the old keywords (`_OldClipKeywords`).
 """
 
 from __future__ import annotations
@@ -128,6 +132,33 @@ def observation_size(env: Env) -> int:
     return int(jax.eval_shape(env.reset, jax.random.key(0)).obs.shape[-1])
 
 
+class _OldClipKeywords:
+    """`jax.numpy`, with a `clip` that also takes NumPy's old `a_min` / `a_max` keywords."""
+
+    def __getattr__(self, name: str):
+        return getattr(jnp, name)
+
+    @staticmethod
+    def clip(x, min=None, max=None, *, a_min=None, a_max=None):  # noqa: A002 (jnp's names)
+        return jnp.clip(x, a_min if min is None else min, a_max if max is None else max)
+
+
+def _old_clip_keywords_work() -> bool:
+    try:
+        jnp.clip(jnp.zeros(()), a_min=0.0)
+        return True
+    except TypeError:
+        return False
+
+
+def _patch_brax_fluid() -> None:
+    """Lets Brax's fluid model (swimmer) run on a JAX whose `clip` lost `a_min` (see above)."""
+    from brax import fluid
+
+    if not isinstance(fluid.jp, _OldClipKeywords) and not _old_clip_keywords_work():
+        fluid.jp = _OldClipKeywords()
+
+
 def make_env(
     name: str,
     backend: str = "mjx",
@@ -146,6 +177,8 @@ def make_env(
     check_env(name, backend, physics)
     if name in TOY_ENVS:
         return TOY_ENVS[name]()
+    if backend != "mjx":
+        _patch_brax_fluid()
     env = brax_envs.get_environment(name, backend=backend)
     options = {}
     if solver_iterations:

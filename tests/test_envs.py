@@ -71,3 +71,32 @@ def test_hopper_on_mjx_through_rollout():
     np.testing.assert_array_equal(t.next_obs[:-1], t.obs[1:])  # one continuous episode
     assert int(episode.length) >= 1 and np.isfinite(float(episode.episode_return))
     assert not np.allclose(t.obs[0], t.obs[-1])  # the physics moved
+
+
+def test_old_clip_keywords_mean_what_numpy_meant():
+    from cemrl_jax.envs import _OldClipKeywords
+
+    x = np.array([-2.0, 0.0, 1e-20, 3.0], np.float32)
+    compat = _OldClipKeywords()
+    np.testing.assert_array_equal(compat.clip(x, a_min=1e-12), np.maximum(x, 1e-12))
+    np.testing.assert_array_equal(compat.clip(x, a_max=1.0), np.minimum(x, 1.0))
+    np.testing.assert_array_equal(compat.clip(x, -1.0, 1.0), np.clip(x, -1.0, 1.0))
+    assert compat.sum is jnp.sum  # the rest is jax.numpy itself
+
+
+@pytest.mark.slow
+def test_swimmer_steps_with_its_fluid_forces_on_the_generalized_backend():
+    """Brax's fluid model (swimmer's drag) calls jnp.clip(a_min=..); it steps, and the drag acts:
+    the same action from the same state without the fluid gives another next state."""
+    env = make_env("swimmer", backend="generalized")
+    assert float(env.sys.viscosity) > 0 and float(env.sys.density) > 0
+    state = jax.jit(env.reset)(jax.random.key(0))
+    step = jax.jit(env.step)
+    action = 0.5 * jnp.ones(env.action_size)
+    for _ in range(3):
+        state = step(state, action)
+    assert np.all(np.isfinite(np.asarray(state.obs))) and np.isfinite(float(state.reward))
+    dry = make_env("swimmer", backend="generalized")
+    dry.sys = dry.sys.replace(viscosity=jnp.float32(0.0), density=jnp.float32(0.0))
+    wet_next, dry_next = step(state, action), jax.jit(dry.step)(state, action)
+    assert not np.allclose(wet_next.pipeline_state.qd, dry_next.pipeline_state.qd, atol=1e-6)

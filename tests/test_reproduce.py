@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 
 import numpy as np
 from conftest import CLI_TINY_ARGS
@@ -33,6 +34,33 @@ def test_a_plan_runs_collects_and_then_skips_what_is_done(tmp_path, capsys):
     reproduce.main(args)  # again: nothing to run
     out = capsys.readouterr().out
     assert "toy_terminating cem: done" in out and "started" not in out
+
+    # The results folder carries the curves: with the run directories gone, the report still
+    # draws the figure from its copy of config.yaml and metrics.csv.
+    copy = tmp_path / "results" / "toy_terminating-cem"
+    assert (copy / "metrics.csv").read_bytes() == (
+        tmp_path / "runs" / "toy_terminating-cem" / "metrics.csv").read_bytes()
+    shutil.rmtree(tmp_path / "runs")
+    report = tmp_path / "REPRODUCTION.md"
+    reproduce.main(["--results", str(tmp_path / "results"), "--report", str(report)])
+    text = report.read_text()
+    assert "(results/figures/toy_terminating.png)" in text
+    assert (tmp_path / "results" / "figures" / "toy_terminating.png").stat().st_size > 1000
+    row = next(line for line in text.splitlines() if line.startswith("| toy_terminating | CEM |"))
+    assert "| 2 | CPU |" in row and "episode_length=" in row
+
+
+def test_each_environment_gets_its_settings_and_a_set_of_the_same_key_wins(tmp_path):
+    parser = reproduce.make_parser()
+    args = parser.parse_args(["--set", "solver_ls_iterations=20", "actor_hidden=[64,64]"])
+    swimmer = reproduce.command(args, "swimmer", "cem", tmp_path / "a")
+    hopper = reproduce.command(args, "hopper", "cem", tmp_path / "b")
+    ant = reproduce.command(args, "ant", "cem", tmp_path / "c")
+    assert "backend=generalized" in swimmer and "solver_ls_iterations=20" in swimmer
+    assert "solver_ls_iterations=20" in hopper and "solver_ls_iterations=10" not in hopper
+    assert "actor_hidden=[64,64]" in ant and not any(a.startswith("backend=") for a in ant)
+    plain = reproduce.command(parser.parse_args([]), "walker2d", "cem", tmp_path / "d")
+    assert "solver_ls_iterations=10" in plain
 
 
 def _result(env, algo, scores, done=True):
@@ -67,3 +95,4 @@ def test_the_report_puts_the_paper_beside_ours_and_judges_the_claims(tmp_path):
     assert "CEM-TD3 >> CEM (x1.5): does not hold" in claims["ant"]
     assert "CEM-TD3 >= TD3: pending" in claims["walker2d"]
     assert "NVIDIA H100 80GB HBM3" in text and "## Table 2" in text
+    assert "[3 seeds, H100 80GB HBM3]" in cells[6]
