@@ -252,31 +252,47 @@ def _paper(algo: str, env: str) -> str:
     return f"{mean} ({var}), median {median}"
 
 
+def _paper_mean_spread(algo: str, env: str) -> tuple[float, float]:
+    """The paper's mean final score and its "Var." column as a fraction (std / mean)."""
+    mean, var, _ = PAPER[algo][env]
+    return float(mean), float(var.rstrip("%")) / 100
+
+
 def orderings(results: dict, env: str) -> list[str]:
-    """The paper's claims on `env`, each said to hold, fail, or wait for its runs."""
+    """The paper's claims on `env`: ours said to hold, fail, or wait for its runs, each beside
+    what the paper's own Table 1 says of it on that environment."""
     def mean(algo):
         r = results.get((env, algo))
         return None if r is None or r.get("mean") is None else r
 
+    def verdict(holds: bool) -> str:
+        return "holds" if holds else "does not hold"
+
+    (p_cem_td3, p_cem_td3_spread), (p_td3, p_td3_spread), (p_cem, _) = (
+        _paper_mean_spread(a, env) for a in ("cem_td3", "td3", "cem"))
+    paper_ge = f"paper: {verdict(p_cem_td3 >= p_td3)} ({p_cem_td3:.0f} vs {p_td3:.0f})"
+    paper_spread = (f"paper: {'<=' if p_cem_td3_spread <= p_td3_spread else '>'} "
+                    f"({p_cem_td3_spread:.1%} vs {p_td3_spread:.1%})")
+    paper_far = (f"paper: {verdict(p_cem_td3 >= FAR_BETTER * p_cem)} "
+                 f"({p_cem_td3:.0f} vs {p_cem:.0f})")
     cem_td3, td3, cem = mean("cem_td3"), mean("td3"), mean("cem")
     lines = []
     if cem_td3 and td3:
         holds = cem_td3["mean"] >= td3["mean"]
-        lines.append(f"CEM-TD3 >= TD3: {'holds' if holds else 'does not hold'} "
-                     f"({cem_td3['mean']:.0f} vs {td3['mean']:.0f})")
+        lines.append(f"CEM-TD3 >= TD3: {verdict(holds)} "
+                     f"({cem_td3['mean']:.0f} vs {td3['mean']:.0f}; {paper_ge})")
         ours = cem_td3["std"] / max(abs(cem_td3["mean"]), 1e-9)
         theirs = td3["std"] / max(abs(td3["mean"]), 1e-9)
         lines.append(f"CEM-TD3's spread {'<=' if ours <= theirs else '>'} TD3's "
-                     f"({ours:.1%} vs {theirs:.1%})")
+                     f"({ours:.1%} vs {theirs:.1%}; {paper_spread})")
     else:
-        lines.append("CEM-TD3 >= TD3: pending")
+        lines.append(f"CEM-TD3 >= TD3: pending ({paper_ge})")
     if cem_td3 and cem:
         ratio = cem_td3["mean"] / cem["mean"] if cem["mean"] > 0 else float("inf")
-        holds = ratio >= FAR_BETTER
-        lines.append(f"CEM-TD3 >> CEM (x{FAR_BETTER}): {'holds' if holds else 'does not hold'} "
-                     f"({cem_td3['mean']:.0f} vs {cem['mean']:.0f})")
+        lines.append(f"CEM-TD3 >> CEM (x{FAR_BETTER}): {verdict(ratio >= FAR_BETTER)} "
+                     f"({cem_td3['mean']:.0f} vs {cem['mean']:.0f}; {paper_far})")
     else:
-        lines.append("CEM-TD3 >> CEM: pending")
+        lines.append(f"CEM-TD3 >> CEM: pending ({paper_far})")
     return lines
 
 

@@ -88,11 +88,16 @@ def test_the_report_puts_the_paper_beside_ours_and_judges_the_claims(tmp_path):
     assert cells[4] == "pending" and cells[5] == "2056 (20%), median 2376"
     assert cells[6].startswith("3100 ± 82") and cells[7] == "3613 (2.9%), median 3722"
     claims = {line.split("**")[1]: line for line in text.splitlines() if line.startswith("- **")}
-    assert "CEM-TD3 >= TD3: holds (3100 vs 3000)" in claims["hopper"]
+    assert "CEM-TD3 >= TD3: holds (3100 vs 3000;" in claims["hopper"]
     assert "CEM-TD3's spread <= TD3's" in claims["hopper"]
     assert "CEM-TD3 >> CEM (x1.5): holds" in claims["hopper"]
-    assert "CEM-TD3 >= TD3: does not hold (1000 vs 2000)" in claims["ant"]
+    assert "CEM-TD3 >= TD3: does not hold (1000 vs 2000;" in claims["ant"]
     assert "CEM-TD3 >> CEM (x1.5): does not hold" in claims["ant"]
     assert "CEM-TD3 >= TD3: pending" in claims["walker2d"]
+    # Beside each claim, what the paper's own table says of it there (swimmer: CEM wins).
+    assert "(3100 vs 3000; paper: holds (3613 vs 3355))" in claims["hopper"]
+    assert "(2.6% vs 27.2%; paper: <= (2.9% vs 5.1%))" in claims["hopper"]
+    assert "CEM-TD3 >> CEM: pending (paper: does not hold (75 vs 351))" in claims["swimmer"]
+    assert "CEM-TD3 >= TD3: pending (paper: holds (75 vs 63))" in claims["swimmer"]
     assert "NVIDIA H100 80GB HBM3" in text and "## Table 2" in text
     assert "[3 seeds, H100 80GB HBM3]" in cells[6]
