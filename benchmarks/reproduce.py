@@ -142,6 +142,14 @@ def command(args, env: str, algo: str, run_dir: Path) -> list[str]:
             f"hydra.run.dir={run_dir}", *(_override(k, v) for k, v in extra.items())]
 
 
+def _relative(path: Path) -> str:
+    """`path` relative to the working directory where it lies below it (results travel)."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def collect(args, env: str, algo: str, run_dir: Path) -> dict:
     """`--results/<env>-<algo>.json`: what the report reads of one run."""
     scores = final_scores(run_dir)
@@ -168,7 +176,7 @@ def collect(args, env: str, algo: str, run_dir: Path) -> dict:
         "curves": summary.get("curves", {}), "device": summary.get("device"),
         "compile_s": summary.get("compile_s"), "train_s": summary.get("train_s"),
         "steps": summary.get("steps"), "commit": commit,
-        "date": datetime.date.today().isoformat(), "run_dir": str(run_dir),
+        "date": datetime.date.today().isoformat(), "run_dir": _relative(run_dir),
     }
     (out / f"{env}-{algo}.json").write_text(json.dumps(result, indent=1))
     return result
@@ -297,7 +305,7 @@ def orderings(results: dict, env: str) -> list[str]:
 
 
 def report(results: dict, figures: list[str]) -> str:
-    cards = sorted({str(r.get("device")) for r in results.values() if r.get("device")})
+    cards = sorted({card(r.get("device")) for r in results.values() if r.get("device")})
     out = [
         "# Reproduction: the paper's Tables 1-2 on Brax",
         "",
@@ -374,7 +382,7 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--deadline", type=float, default=float("inf"),
                         help="seconds: then the run going is stopped (resumed next call)")
     parser.add_argument("--runs", default="runs/reproduce")
-    parser.add_argument("--results", default="results/reproduce")
+    parser.add_argument("--results", default="benchmarks/results/reproduce")
     parser.add_argument("--report", nargs="?", const="REPRODUCTION.md", default=None,
                         help="write the report (default REPRODUCTION.md) instead of running")
     parser.add_argument("--no-figures", action="store_true")

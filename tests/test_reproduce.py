@@ -99,5 +99,5 @@ def test_the_report_puts_the_paper_beside_ours_and_judges_the_claims(tmp_path):
     assert "(2.6% vs 27.2%; paper: <= (2.9% vs 5.1%))" in claims["hopper"]
     assert "CEM-TD3 >> CEM: pending (paper: does not hold (75 vs 351))" in claims["swimmer"]
     assert "CEM-TD3 >= TD3: pending (paper: holds (75 vs 63))" in claims["swimmer"]
-    assert "NVIDIA H100 80GB HBM3" in text and "## Table 2" in text
+    assert "Cards: H100 80GB HBM3." in text and "## Table 2" in text
     assert "[3 seeds, H100 80GB HBM3]" in cells[6]
