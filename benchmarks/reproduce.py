@@ -41,8 +41,8 @@ import numpy as np
 import yaml
 
 from benchmarks.algorithms import _tail, _wait, saved_run, summarize
+from experiments.plot import RUN_FILES  # what the figures read of a run directory
 
-CURVE_FILES = ("config.yaml", "metrics.csv")  # what experiments.plot reads of a run directory
 ENVS = ("halfcheetah", "hopper", "walker2d", "swimmer", "ant")
 # The paper's order of work: what the speed work lets us afford first.
 STAGES = {
@@ -84,10 +84,10 @@ FAR_BETTER = 1.5  # "CEM-TD3 >> CEM": at least this ratio of mean final scores
 # XML's 50 line-search iterations; 10 is 2.2-2.9x faster and as close to a converged solver on
 # every state checked (benchmarks/RESULTS.md, `benchmarks.mjx_solver`).
 ENV_SETTINGS = {
-    "swimmer": {"backend": "generalized"},
-    "hopper": {"solver_ls_iterations": 10},
-    "halfcheetah": {"solver_ls_iterations": 10},
-    "walker2d": {"solver_ls_iterations": 10},
+    "swimmer": ("backend=generalized",),
+    "hopper": ("solver_ls_iterations=10",),
+    "halfcheetah": ("solver_ls_iterations=10",),
+    "walker2d": ("solver_ls_iterations=10",),
 }
 
 
@@ -116,30 +116,26 @@ def is_done(run_dir: Path, seeds: int) -> bool:
     return len(finals) >= seeds
 
 
-def settings(args, env: str) -> dict:
-    """key -> value of what a run of `env` sets beyond env/algo/seeds/budget: the environment's
-    `ENV_SETTINGS`, then `--set` (which wins)."""
-    given = {k: yaml.safe_load(v) for k, _, v in (p.partition("=") for p in args.set)}
-    return {**ENV_SETTINGS.get(env, {}), **given}
-
-
-def _override(key: str, value) -> str:
-    """`key=value` as the runner's command line reads it (YAML, lists without spaces)."""
-    text = yaml.safe_dump(value, default_flow_style=True, width=10**6).strip()
-    return f"{key}={text.removesuffix('...').strip().replace(', ', ',')}"
+def settings(args, env: str) -> list[str]:
+    """The `key=value` a run of `env` gets beyond env/algo/seeds/budget: the environment's
+    `ENV_SETTINGS` whose key `--set` does not give, then `--set` itself."""
+    given = {p.partition("=")[0] for p in args.set}
+    return [p for p in ENV_SETTINGS.get(env, ()) if p.partition("=")[0] not in given] + list(
+        args.set)
 
 
 def command(args, env: str, algo: str, run_dir: Path) -> list[str]:
     """The runner's command line for one run: fresh, or `resume=` if it holds a checkpoint."""
     extra = settings(args, env)
     expected = {"env": env, "algo": algo, "num_seeds": args.seeds,
-                "total_steps": args.total_steps, **extra}
+                "total_steps": args.total_steps,
+                **{k: yaml.safe_load(v) for k, _, v in (p.partition("=") for p in extra)}}
     if saved_run(str(run_dir), expected):
         return [sys.executable, "-m", "experiments.run", f"resume={run_dir}"]
     return [sys.executable, "-m", "experiments.run", f"env={env}", f"algo={algo}",
             f"num_seeds={args.seeds}", f"total_steps={args.total_steps}", "progress=false",
             "tensorboard=false", f"checkpoint_every={args.checkpoint_every}",
-            f"hydra.run.dir={run_dir}", *(_override(k, v) for k, v in extra.items())]
+            f"hydra.run.dir={run_dir}", *extra]
 
 
 def _relative(path: Path) -> str:
@@ -162,12 +158,12 @@ def collect(args, env: str, algo: str, run_dir: Path) -> dict:
     # which the report draws its figures on any machine.
     copy = out / f"{env}-{algo}"
     copy.mkdir(parents=True, exist_ok=True)
-    for name in CURVE_FILES:
+    for name in RUN_FILES:
         if (run_dir / name).is_file():
             shutil.copyfile(run_dir / name, copy / name)
     result = {
         "env": env, "algo": algo, "seeds": len(scores), "total_steps": args.total_steps,
-        "set": [_override(k, v) for k, v in settings(args, env).items()],
+        "set": settings(args, env),
         "done": is_done(run_dir, args.seeds),
         "final_scores": scores,
         "mean": float(values.mean()) if len(values) else None,
@@ -345,7 +341,7 @@ def curve_dirs(folder: Path, results: dict) -> list[str]:
     dirs = []
     for (env, algo), r in sorted(results.items()):
         copy = folder / f"{env}-{algo}"
-        if all((copy / name).is_file() for name in CURVE_FILES):
+        if all((copy / name).is_file() for name in RUN_FILES):
             dirs.append(str(copy))
         elif Path(r["run_dir"]).exists():
             dirs.append(r["run_dir"])

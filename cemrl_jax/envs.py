@@ -151,11 +151,12 @@ def _old_clip_keywords_work() -> bool:
         return False
 
 
+@functools.cache
 def _patch_brax_fluid() -> None:
     """Lets Brax's fluid model (swimmer) run on a JAX whose `clip` lost `a_min` (see above)."""
     from brax import fluid
 
-    if not isinstance(fluid.jp, _OldClipKeywords) and not _old_clip_keywords_work():
+    if not _old_clip_keywords_work():
         fluid.jp = _OldClipKeywords()
 
 

@@ -8,9 +8,9 @@ Each curve is the return of the mean actor against counted environment steps (`e
 the steps at which that actor was formed) over the seeds of comparable runs: runs are grouped by
 their whole config apart from the seed (algorithm, environment, budget, every hyper-parameter;
 the options that never change results, `loop_unroll`, `flat_optimizer` and `presample_draws`,
-aside), so runs of
-another budget or setting become curves of their own instead of extra seeds. A curve shows the
-mean over seeds with a 68% confidence band (mean ± one standard error) and the median dotted;
+aside), so runs of another budget or setting become curves of their own instead of extra seeds.
+A curve shows the mean over seeds with a 68% confidence band (mean ± one standard error) and the
+median dotted;
 `--by` names the keys its label shows (the keys in which curves of the same label differ are
 added). Seeds are interpolated onto a common grid that ends where the shortest of them ends; the
 command says so whenever that cuts a longer seed. It prints what it grouped. Works on runs that
