@@ -15,13 +15,21 @@ its `ENV_SETTINGS` (swimmer: `backend=generalized`; hopper, halfcheetah, walker2
 
     python -m benchmarks.reproduce --stage 1 --deadline 540         # CEM-TD3 and CEM, 5 envs
     python -m benchmarks.reproduce --stage 2                          # TD3
+    python -m benchmarks.reproduce --stage 3                          # CEM-DDPG, multi-TD3, ERL
+    python -m benchmarks.reproduce --stage 4                          # the ablations
     python -m benchmarks.reproduce --report                           # REPRODUCTION.md + figures
 
+The ablations of the paper's appendices are runs named `<algo>+<variant>`: `+im` importance
+mixing, `+an` action noise, `+relu` a ReLU actor (`VARIANTS`); stage 4 is CEM-TD3 with each, CEM
+with importance mixing, and CEM with a ReLU actor on swimmer (the paper's Appendix F).
+
 `--report` writes `REPRODUCTION.md` from the results folder (no run needed): Table 1 (CEM, TD3,
-multi-actor TD3, CEM-TD3) and Table 2 (ERL, CEM-DDPG, CEM-TD3) with the paper's figures beside
-ours, the ordering checks the paper's claims rest on (CEM-TD3 >= TD3, CEM-TD3 >> CEM, CEM-TD3's
-spread against TD3's) per environment, and one figure per environment (`experiments.plot` on the
-run directories). Brax scores are not on the Gym scale: compare orderings and gaps, not values.
+multi-actor TD3, CEM-TD3), Table 2 (ERL, CEM-DDPG, CEM-TD3) and the ablation tables (the
+paper's Tables 3-4 and CEM's ablations) with the paper's figures beside ours; the ordering
+checks the paper's claims rest on (CEM-TD3 >= TD3, CEM-TD3 >> CEM, CEM-TD3's spread against
+TD3's) and each ablation's change, per environment; one figure per environment
+(`experiments.plot`), and one per ablation group where its runs exist. Brax scores are not on
+the Gym scale: compare orderings and gaps, not values.
 """
 
 from __future__ import annotations
@@ -45,17 +53,52 @@ from experiments.plot import RUN_FILES  # what the figures read of a run directo
 
 ENVS = ("halfcheetah", "hopper", "walker2d", "swimmer", "ant")
 # The paper's order of work: what the speed work lets us afford first.
+ALGOS = ("cem", "td3", "multi_td3", "cem_td3", "erl", "cem_ddpg")
+# The paper's ablations (Appendix B: importance mixing, C: action noise, F: a ReLU actor): a run
+# named "<algo>+<variant>" is that algorithm with the variant's settings.
+VARIANTS = {
+    "im": ("importance_mixing=true",),
+    "an": ("action_noise=true",),
+    "relu": ("actor_activation=relu",),
+}
 STAGES = {
     1: ("cem_td3", "cem"),
     2: ("td3",),
     3: ("cem_ddpg", "multi_td3", "erl"),
+    4: ("cem_td3+im", "cem_td3+an", "cem_td3+relu", "cem+im", "cem+relu"),
 }
+# Runs the paper shows on some environments only (Appendix F: CEM's ReLU actor on swimmer).
+RUN_ENVS = {"cem+relu": ("swimmer",)}
 TABLES = {
     "Table 1": ("cem", "td3", "multi_td3", "cem_td3"),
     "Table 2": ("erl", "cem_ddpg", "cem_td3"),
+    "Table 3: importance mixing (Appendix B)": ("cem_td3", "cem_td3+im"),
+    "Table 4: action noise and a ReLU actor (Appendices C, F)": (
+        "cem_td3", "cem_td3+an", "cem_td3+relu"),
+    "CEM's ablations (Appendices B, F; the paper shows them as curves only)": (
+        "cem", "cem+im", "cem+relu"),
 }
 NAMES = {"cem": "CEM", "td3": "TD3", "multi_td3": "multi-actor TD3", "cem_td3": "CEM-TD3",
-         "erl": "ERL", "cem_ddpg": "CEM-DDPG"}
+         "erl": "ERL", "cem_ddpg": "CEM-DDPG", "cem_td3+im": "CEM-TD3 + IM",
+         "cem_td3+an": "CEM-TD3 + AN", "cem_td3+relu": "CEM-TD3, ReLU actor",
+         "cem+im": "CEM + IM", "cem+relu": "CEM, ReLU actor"}
+# Figures: a folder under the results' figures/ -> the runs drawn together, one PNG per
+# environment ("": the algorithms of Tables 1-2; the others where an ablation of theirs ran).
+FIGURE_GROUPS = {
+    "": ALGOS,
+    "importance_mixing": ("cem_td3", "cem_td3+im", "cem", "cem+im"),
+    "action_noise_relu": ("cem_td3", "cem_td3+an", "cem_td3+relu", "cem", "cem+relu"),
+}
+# What the paper concludes of each ablation (its Appendices B, C and F).
+PAPER_VERDICTS = {
+    "cem_td3+im": "importance mixing has a limited impact on CEM-TD3",
+    "cem_td3+an": "no conclusive evidence that action noise improves CEM-TD3",
+    "cem_td3+relu": "tanh often gives significantly stronger performance than ReLU",
+    "cem+im": "importance mixing brings CEM some instability and no clear gain",
+    "cem+relu": "a ReLU actor costs CEM 60% on swimmer",
+}
+# Changes the paper gives in its text only (Appendix F, of CEM on swimmer).
+PAPER_CHANGES = {"cem+relu": {"swimmer": -0.60}}
 # Pourchot & Sigaud (ICLR 2019), Tables 1 and 2: (mean, "Var." as printed, median), 10 seeds,
 # 1M steps, Gym MuJoCo v2.
 PAPER = {
@@ -77,6 +120,17 @@ PAPER = {
     "cem_ddpg": {"halfcheetah": (11035, "2.7%", 11276), "hopper": (3444, "1.6%", 3499),
                  "walker2d": (2865, "7.6%", 2958), "swimmer": (268, "12%", 279),
                  "ant": (2170, "52%", 3574)},
+    # Appendix tables 3 and 4. They print CEM-TD3's halfcheetah median as 11147, Tables 1-2 as
+    # 11539; the CEM-TD3 columns here show the latter.
+    "cem_td3+im": {"halfcheetah": (10601, "4.9%", 11539), "hopper": (3589, "1.2%", 3616),
+                   "walker2d": (4420, "2.3%", 4468), "swimmer": (117, "11%", 135),
+                   "ant": (4235, "7.8%", 4013)},
+    "cem_td3+an": {"halfcheetah": (11006, "2.7%", 11086), "hopper": (3541, "5.7%", 3761),
+                   "walker2d": (4542, "5.7%", 4392), "swimmer": (74, "15%", 62),
+                   "ant": (3711, "7.9%", 3604)},
+    "cem_td3+relu": {"halfcheetah": (10267, "3.7%", 10133), "hopper": (3604, "2.6%", 3716),
+                     "walker2d": (4311, "7.5%", 4534), "swimmer": (118, "21%", 114),
+                     "ant": (2264, "16%", 2499)},
 }
 FAR_BETTER = 1.5  # "CEM-TD3 >> CEM": at least this ratio of mean final scores
 # Settings every run of an environment gets (a `--set` of the same key wins). Swimmer exists on
@@ -116,17 +170,32 @@ def is_done(run_dir: Path, seeds: int) -> bool:
     return len(finals) >= seeds
 
 
-def settings(args, env: str) -> list[str]:
+def split_run(name: str) -> tuple[str, str | None]:
+    """"cem_td3+im" -> ("cem_td3", "im"); "cem" -> ("cem", None). Unknown parts: SystemExit."""
+    algo, _, variant = name.partition("+")
+    if algo not in ALGOS:
+        raise SystemExit(f"reproduce: unknown algorithm {algo!r} in {name!r}; the algorithms "
+                         f"are {', '.join(ALGOS)}")
+    if variant and variant not in VARIANTS:
+        raise SystemExit(f"reproduce: unknown variant {variant!r} in {name!r}; the variants "
+                         f"are {', '.join(VARIANTS)}")
+    return algo, variant or None
+
+
+def settings(args, env: str, name: str = "") -> list[str]:
     """The `key=value` a run of `env` gets beyond env/algo/seeds/budget: the environment's
-    `ENV_SETTINGS` whose key `--set` does not give, then `--set` itself."""
+    `ENV_SETTINGS` and the run's variant (`VARIANTS`) whose key `--set` does not give, then
+    `--set` itself."""
+    variant = split_run(name)[1] if name else None
     given = {p.partition("=")[0] for p in args.set}
-    return [p for p in ENV_SETTINGS.get(env, ()) if p.partition("=")[0] not in given] + list(
-        args.set)
+    own = ENV_SETTINGS.get(env, ()) + VARIANTS.get(variant, ())
+    return [p for p in own if p.partition("=")[0] not in given] + list(args.set)
 
 
-def command(args, env: str, algo: str, run_dir: Path) -> list[str]:
+def command(args, env: str, name: str, run_dir: Path) -> list[str]:
     """The runner's command line for one run: fresh, or `resume=` if it holds a checkpoint."""
-    extra = settings(args, env)
+    algo = split_run(name)[0]
+    extra = settings(args, env, name)
     expected = {"env": env, "algo": algo, "num_seeds": args.seeds,
                 "total_steps": args.total_steps,
                 **{k: yaml.safe_load(v) for k, _, v in (p.partition("=") for p in extra)}}
@@ -146,8 +215,9 @@ def _relative(path: Path) -> str:
         return str(path)
 
 
-def collect(args, env: str, algo: str, run_dir: Path) -> dict:
-    """`--results/<env>-<algo>.json`: what the report reads of one run."""
+def collect(args, env: str, name: str, run_dir: Path) -> dict:
+    """`--results/<env>-<name>.json`: what the report reads of one run."""
+    algo, variant = split_run(name)
     scores = final_scores(run_dir)
     values = np.array(list(scores.values()), float)
     summary = summarize(str(run_dir))
@@ -156,14 +226,14 @@ def collect(args, env: str, algo: str, run_dir: Path) -> dict:
     out = Path(args.results)
     # The curves travel with the results: a copy of the run's config and metrics (small), from
     # which the report draws its figures on any machine.
-    copy = out / f"{env}-{algo}"
+    copy = out / f"{env}-{name}"
     copy.mkdir(parents=True, exist_ok=True)
-    for name in RUN_FILES:
-        if (run_dir / name).is_file():
-            shutil.copyfile(run_dir / name, copy / name)
+    for file in RUN_FILES:
+        if (run_dir / file).is_file():
+            shutil.copyfile(run_dir / file, copy / file)
     result = {
-        "env": env, "algo": algo, "seeds": len(scores), "total_steps": args.total_steps,
-        "set": settings(args, env),
+        "env": env, "algo": algo, "run": name, "variant": variant, "seeds": len(scores),
+        "total_steps": args.total_steps, "set": settings(args, env, name),
         "done": is_done(run_dir, args.seeds),
         "final_scores": scores,
         "mean": float(values.mean()) if len(values) else None,
@@ -174,39 +244,46 @@ def collect(args, env: str, algo: str, run_dir: Path) -> dict:
         "steps": summary.get("steps"), "commit": commit,
         "date": datetime.date.today().isoformat(), "run_dir": _relative(run_dir),
     }
-    (out / f"{env}-{algo}.json").write_text(json.dumps(result, indent=1))
+    (out / f"{env}-{name}.json").write_text(json.dumps(result, indent=1))
     return result
+
+
+def plan(args) -> list[tuple[str, str]]:
+    """The (run name, environment) pairs to run, in order: each run name (`--algos`, else the
+    `--stage`s') on each of `--envs` that the paper runs it on. Every name is checked first."""
+    names = args.algos.split(",") if args.algos else [a for s in args.stage for a in STAGES[s]]
+    for name in names:
+        split_run(name)
+    return [(name, env) for name in names for env in args.envs.split(",")
+            if env in RUN_ENVS.get(name, (env,))]
 
 
 def run_plan(args) -> list[dict]:
     start = time.monotonic()
-    algos = args.algos.split(",") if args.algos else [a for s in args.stage for a in STAGES[s]]
-    envs = args.envs.split(",")
     results = []
-    for algo in algos:
-        for env in envs:
-            run_dir = Path(args.runs).resolve() / f"{env}-{algo}"
-            if is_done(run_dir, args.seeds):
-                print(f"{env} {algo}: done", flush=True)
-                results.append(collect(args, env, algo, run_dir))
-                continue
-            if time.monotonic() - start >= args.deadline:
-                print(f"{env} {algo}: not started before the deadline", flush=True)
-                continue
-            cmd = command(args, env, algo, run_dir)
-            run_dir.mkdir(parents=True, exist_ok=True)
-            print(f"{env} {algo}: {'resumed' if 'resume=' in cmd[-1] else 'started'}", flush=True)
-            env_vars = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
-            with open(run_dir / "stdout.txt", "a") as out:
-                proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env_vars)
-                stopped = _wait(proc, start + args.deadline)
-            if not stopped and proc.returncode != 0:
-                print(f"{env} {algo} failed (exit {proc.returncode}):\n"
-                      f"{_tail(str(run_dir / 'stdout.txt'))}", flush=True)
-            result = collect(args, env, algo, run_dir)
-            print(f"{env} {algo}: {'done' if result['done'] else 'stopped'}, "
-                  f"{result['seeds']} seeds, mean {result['mean']}", flush=True)
-            results.append(result)
+    for name, env in plan(args):
+        run_dir = Path(args.runs).resolve() / f"{env}-{name}"
+        if is_done(run_dir, args.seeds):
+            print(f"{env} {name}: done", flush=True)
+            results.append(collect(args, env, name, run_dir))
+            continue
+        if time.monotonic() - start >= args.deadline:
+            print(f"{env} {name}: not started before the deadline", flush=True)
+            continue
+        cmd = command(args, env, name, run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        print(f"{env} {name}: {'resumed' if 'resume=' in cmd[-1] else 'started'}", flush=True)
+        env_vars = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+        with open(run_dir / "stdout.txt", "a") as out:
+            proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env_vars)
+            stopped = _wait(proc, start + args.deadline)
+        if not stopped and proc.returncode != 0:
+            print(f"{env} {name} failed (exit {proc.returncode}):\n"
+                  f"{_tail(str(run_dir / 'stdout.txt'))}", flush=True)
+        result = collect(args, env, name, run_dir)
+        print(f"{env} {name}: {'done' if result['done'] else 'stopped'}, "
+              f"{result['seeds']} seeds, mean {result['mean']}", flush=True)
+        results.append(result)
     return results
 
 
@@ -214,8 +291,9 @@ def run_plan(args) -> list[dict]:
 
 
 def load_results(folder: Path) -> dict[tuple[str, str], dict]:
-    return {(r["env"], r["algo"]): r for r in map(json.loads, (p.read_text() for p in
-            sorted(folder.glob("*-*.json"))))}
+    """(env, run name) -> the run's results (a run name is its algorithm, "+variant" if any)."""
+    runs = (json.loads(p.read_text()) for p in sorted(folder.glob("*-*.json")))
+    return {(r["env"], r.get("run") or r["algo"]): r for r in runs}
 
 
 def _ours(r: dict | None) -> str:
@@ -251,9 +329,50 @@ def runs_table(results: dict) -> list[str]:
     return rows
 
 
-def _paper(algo: str, env: str) -> str:
-    mean, var, median = PAPER[algo][env]
+def _paper(name: str, env: str) -> str:
+    if env in PAPER_CHANGES.get(name, {}):
+        base = NAMES[split_run(name)[0]]
+        return f"{PAPER_CHANGES[name][env]:+.0%} against {base} (its text; curves only)"
+    if name not in PAPER:
+        return "curves only"
+    mean, var, median = PAPER[name][env]
     return f"{mean} ({var}), median {median}"
+
+
+def _cells(results: dict, name: str, env: str) -> str:
+    """One run's two cells of a table row: ours, then the paper's."""
+    if env not in RUN_ENVS.get(name, (env,)):
+        return "not in the plan | not in the paper"
+    return f"{_ours(results.get((env, name)))} | {_paper(name, env)}"
+
+
+def _change(new: float, base: float) -> str:
+    return f"{(new - base) / abs(base):+.1%}" if base else "n/a"
+
+
+def ablations(results: dict, env: str) -> list[str]:
+    """Each ablation of `env` against its base algorithm: the relative change of the mean
+    final score, ours beside the paper's (where the paper prints one)."""
+    lines = []
+    for name in STAGES[4]:
+        if env not in RUN_ENVS.get(name, (env,)):
+            continue
+        base = split_run(name)[0]
+        if name in PAPER:
+            p_new, p_base = PAPER[name][env][0], PAPER[base][env][0]
+            paper = f"paper: {_change(p_new, p_base)} ({p_new} vs {p_base})"
+        elif env in PAPER_CHANGES.get(name, {}):
+            paper = f"paper: {PAPER_CHANGES[name][env]:+.0%} (its text)"
+        else:
+            paper = "paper: curves only"
+        ours, theirs = results.get((env, name)), results.get((env, base))
+        if ours and theirs and ours.get("mean") is not None and theirs.get("mean") is not None:
+            value = (f"{_change(ours['mean'], theirs['mean'])} "
+                     f"({ours['mean']:.0f} vs {theirs['mean']:.0f}; {paper})")
+        else:
+            value = f"pending ({paper})"
+        lines.append(f"{NAMES[name]} vs {NAMES[base]}: {value}")
+    return lines
 
 
 def _paper_mean_spread(algo: str, env: str) -> tuple[float, float]:
@@ -300,7 +419,9 @@ def orderings(results: dict, env: str) -> list[str]:
     return lines
 
 
-def report(results: dict, figures: list[str]) -> str:
+def report(results: dict, figures: list[str], ablation_figures: dict | None = None) -> str:
+    """REPRODUCTION.md's text. `figures`: the main figures' paths; `ablation_figures`: a
+    FIGURE_GROUPS folder -> its figures' paths."""
     cards = sorted({card(r.get("device")) for r in results.values() if r.get("device")})
     out = [
         "# Reproduction: the paper's Tables 1-2 on Brax",
@@ -320,11 +441,19 @@ def report(results: dict, figures: list[str]) -> str:
                                                 for a in algos) + " |",
                 "| --- |" + " --- | --- |" * len(algos)]
         for env in ENVS:
-            cells = [f"{_ours(results.get((env, a)))} | {_paper(a, env)}" for a in algos]
+            cells = [_cells(results, a, env) for a in algos]
             out.append(f"| {env} | " + " | ".join(cells) + " |")
     out += ["", "## The paper's claims, per environment", ""]
     for env in ENVS:
         out.append(f"- **{env}**: " + "; ".join(orderings(results, env)))
+    out += ["", "## The ablations, per environment", "",
+            "The change of the mean final score against the same algorithm without the "
+            "ablation. The paper concludes: "
+            + "; ".join(f"{NAMES[n]}: {v}" for n, v in PAPER_VERDICTS.items())
+            + ". Its appendix tables print CEM-TD3's halfcheetah median as 11147, Tables 1-2 "
+            "as 11539 (shown here).", ""]
+    for env in ENVS:
+        out.append(f"- **{env}**: " + "; ".join(ablations(results, env)))
     if results:
         out += ["", "## Runs", "",
                 "Counted steps: the mean over seeds of the last row (a seed's last generation "
@@ -333,14 +462,18 @@ def report(results: dict, figures: list[str]) -> str:
     if figures:
         out += ["", "## Learning curves", ""]
         out += [f"![{Path(f).stem}]({f})" for f in figures]
+    for group, paths in (ablation_figures or {}).items():
+        if paths:
+            out += ["", f"## Ablation curves: {group.replace('_', ' ')}", ""]
+            out += [f"![{Path(f).stem}, {group}]({f})" for f in paths]
     return "\n".join(out) + "\n"
 
 
 def curve_dirs(folder: Path, results: dict) -> list[str]:
     """Per run, the results folder's copy of its config and metrics (else its run directory)."""
     dirs = []
-    for (env, algo), r in sorted(results.items()):
-        copy = folder / f"{env}-{algo}"
+    for (env, name), r in sorted(results.items()):
+        copy = folder / f"{env}-{name}"
         if all((copy / name).is_file() for name in RUN_FILES):
             dirs.append(str(copy))
         elif Path(r["run_dir"]).exists():
@@ -348,19 +481,34 @@ def curve_dirs(folder: Path, results: dict) -> list[str]:
     return dirs
 
 
+def figure_runs(results: dict, group: str) -> dict:
+    """The runs one FIGURE_GROUPS folder draws: its runs, and for an ablation folder only on the
+    environments where one of its ablations ran."""
+    chosen = {key: r for key, r in results.items() if key[1] in FIGURE_GROUPS[group]}
+    if group:
+        envs = {env for env, name in chosen if "+" in name}
+        chosen = {key: r for key, r in chosen.items() if key[0] in envs}
+    return chosen
+
+
 def write_report(args) -> Path:
-    results = load_results(Path(args.results))
-    figures = []
-    run_dirs = curve_dirs(Path(args.results), results)
-    if run_dirs and not args.no_figures:
+    folder = Path(args.results)
+    results = load_results(folder)
+    drawn: dict[str, list[str]] = {}
+    if not args.no_figures:
         from experiments import plot
 
-        fig_dir = Path(args.results) / "figures"
-        plot.main([*run_dirs, "--out", str(fig_dir), "--by", "algo"])
         here = Path(args.report).resolve().parent
-        figures = [os.path.relpath(p, here) for p in sorted(fig_dir.glob("*.png"))]
+        for group in FIGURE_GROUPS:
+            run_dirs = curve_dirs(folder, figure_runs(results, group))
+            if not run_dirs:
+                continue
+            fig_dir = folder / "figures" / group
+            plot.main([*run_dirs, "--out", str(fig_dir), "--by", "algo"])
+            drawn[group] = [os.path.relpath(p, here) for p in sorted(fig_dir.glob("*.png"))]
     path = Path(args.report)
-    path.write_text(report(results, figures))
+    main_figures = drawn.pop("", [])
+    path.write_text(report(results, main_figures, drawn))
     print(f"wrote {path} ({len(results)} runs)")
     return path
 
@@ -369,7 +517,9 @@ def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.reproduce", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--stage", type=int, nargs="+", default=[1], choices=sorted(STAGES))
-    parser.add_argument("--algos", default="", help="instead of --stage: these algorithms")
+    parser.add_argument("--algos", default="",
+                        help="instead of --stage: these runs (an algorithm, or algo+im, +an, "
+                             "+relu)")
     parser.add_argument("--envs", default=",".join(ENVS))
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--total-steps", type=int, default=1_000_000)

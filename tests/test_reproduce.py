@@ -8,6 +8,7 @@ import json
 import shutil
 
 import numpy as np
+import pytest
 from conftest import CLI_TINY_ARGS
 
 from benchmarks import reproduce
@@ -34,6 +35,13 @@ def test_a_plan_runs_collects_and_then_skips_what_is_done(tmp_path, capsys):
     reproduce.main(args)  # again: nothing to run
     out = capsys.readouterr().out
     assert "toy_terminating cem: done" in out and "started" not in out
+
+    # An ablation is its own run: the runner got the variant's setting, the results name it.
+    reproduce.main([a if a != "cem" else "cem+im" for a in args])
+    saved = (tmp_path / "runs" / "toy_terminating-cem+im" / "config.yaml").read_text()
+    assert "importance_mixing: true" in saved
+    ablation = json.loads((tmp_path / "results" / "toy_terminating-cem+im.json").read_text())
+    assert ablation["algo"] == "cem" and ablation["variant"] == "im" and ablation["done"]
 
     # The results folder carries the curves: with the run directories gone, the report still
     # draws the figure from its copy of config.yaml and metrics.csv.
@@ -87,7 +95,8 @@ def test_the_report_puts_the_paper_beside_ours_and_judges_the_claims(tmp_path):
     assert cells[0].startswith("1100 ± 82") and cells[1] == "1055 (1.3%), median 1040"
     assert cells[4] == "pending" and cells[5] == "2056 (20%), median 2376"
     assert cells[6].startswith("3100 ± 82") and cells[7] == "3613 (2.9%), median 3722"
-    claims = {line.split("**")[1]: line for line in text.splitlines() if line.startswith("- **")}
+    section = text[text.index("## The paper's claims"):text.index("## The ablations")]
+    claims = {line.split("**")[1]: line for line in section.splitlines() if line.startswith("- **")}
     assert "CEM-TD3 >= TD3: holds (3100 vs 3000;" in claims["hopper"]
     assert "CEM-TD3's spread <= TD3's" in claims["hopper"]
     assert "CEM-TD3 >> CEM (x1.5): holds" in claims["hopper"]
@@ -101,3 +110,65 @@ def test_the_report_puts_the_paper_beside_ours_and_judges_the_claims(tmp_path):
     assert "CEM-TD3 >= TD3: pending (paper: holds (75 vs 63))" in claims["swimmer"]
     assert "Cards: H100 80GB HBM3." in text and "## Table 2" in text
     assert "[3 seeds, H100 80GB HBM3]" in cells[6]
+
+
+def test_an_ablation_is_its_algorithm_with_the_variant_settings(tmp_path):
+    parser = reproduce.make_parser()
+    cmd = reproduce.command(parser.parse_args([]), "hopper", "cem_td3+im", tmp_path / "a")
+    assert "algo=cem_td3" in cmd and "importance_mixing=true" in cmd
+    assert "solver_ls_iterations=10" in cmd  # the environment's settings still apply
+    relu = reproduce.command(parser.parse_args([]), "swimmer", "cem+relu", tmp_path / "b")
+    assert "algo=cem" in relu and "actor_activation=relu" in relu and "backend=generalized" in relu
+    given = reproduce.command(parser.parse_args(["--set", "importance_mixing=false"]), "ant",
+                              "cem_td3+im", tmp_path / "c")
+    assert "importance_mixing=false" in given and "importance_mixing=true" not in given
+    # The plan: stage 4 runs CEM's ReLU actor on swimmer only (the paper's Appendix F).
+    plan = reproduce.plan(parser.parse_args(["--stage", "4", "--envs", "hopper,swimmer"]))
+    assert ("cem+relu", "swimmer") in plan and ("cem+relu", "hopper") not in plan
+    assert ("cem_td3+an", "hopper") in plan and len(plan) == 9
+    for bad, word in (("cem_td3+xx", "variant"), ("cemtd3", "algorithm")):
+        with pytest.raises(SystemExit, match=f"unknown {word}"):
+            reproduce.plan(parser.parse_args(["--algos", f"cem,{bad}"]))
+
+
+def test_the_ablation_tables_and_changes_beside_the_paper(tmp_path):
+    results = {
+        ("hopper", "cem_td3"): _result("hopper", "cem_td3", [3000, 3200]),
+        ("hopper", "cem_td3+im"): _result("hopper", "cem_td3", [3300, 3300]),
+        ("swimmer", "cem"): _result("swimmer", "cem", [300, 300]),
+        ("swimmer", "cem+relu"): _result("swimmer", "cem", [150, 150]),
+    }
+    text = reproduce.report(results, figures=[], ablation_figures={
+        "importance_mixing": ["results/figures/importance_mixing/hopper.png"]})
+    table3 = text[text.index("## Table 3"):text.index("## Table 4")]
+    hopper = next(line for line in table3.splitlines() if line.startswith("| hopper |"))
+    cells = [c.strip() for c in hopper.strip("|").split("|")][1:]
+    assert cells[0].startswith("3100 ± 100") and cells[1] == "3613 (2.9%), median 3722"
+    assert cells[2].startswith("3300 ± 0") and cells[3] == "3589 (1.2%), median 3616"
+    cem = text[text.index("## CEM's ablations"):text.index("## The paper's claims")]
+    swimmer = next(line for line in cem.splitlines() if line.startswith("| swimmer |"))
+    assert "-60% against CEM" in swimmer
+    assert "| hopper |" in cem and "not in the plan" in cem.split("| hopper |")[1].split("\n")[0]
+    lines = {line.split("**")[1]: line for line in
+             text[text.index("## The ablations"):].splitlines() if line.startswith("- **")}
+    # (3300 - 3100) / 3100 = +6.5%; the paper's (3589 - 3613) / 3613 = -0.7%.
+    assert "CEM-TD3 + IM vs CEM-TD3: +6.5% (3300 vs 3100; paper: -0.7% (3589 vs 3613))" in (
+        lines["hopper"])
+    assert "CEM, ReLU actor vs CEM: -50.0% (150 vs 300; paper: -60% (its text))" in (
+        lines["swimmer"])
+    assert "CEM-TD3 + AN vs CEM-TD3: pending (paper: -2.0% (3541 vs 3613))" in lines["hopper"]
+    assert "## Ablation curves: importance mixing" in text
+    assert "(results/figures/importance_mixing/hopper.png)" in text
+
+
+def test_ablation_figures_draw_only_where_an_ablation_ran():
+    results = {(env, name): {} for env, name in [
+        ("hopper", "cem_td3"), ("hopper", "cem"), ("hopper", "cem+im"), ("ant", "cem_td3"),
+        ("ant", "td3"), ("swimmer", "cem+relu"), ("swimmer", "cem")]}
+    assert set(reproduce.figure_runs(results, "")) == {
+        ("hopper", "cem_td3"), ("hopper", "cem"), ("ant", "cem_td3"), ("ant", "td3"),
+        ("swimmer", "cem")}
+    assert set(reproduce.figure_runs(results, "importance_mixing")) == {
+        ("hopper", "cem_td3"), ("hopper", "cem"), ("hopper", "cem+im")}
+    assert set(reproduce.figure_runs(results, "action_noise_relu")) == {
+        ("swimmer", "cem+relu"), ("swimmer", "cem")}
