@@ -26,25 +26,6 @@ DEFAULT_COMPILE_CACHE = "~/.cache/cemrl_jax/xla"
 RETIRE_REMAINING = 0.1  # finished seeds leave the batch while another has > 10% of its steps to go
 
 
-def retirement_pays(
-    behind: int,
-    progress_per_call: int,
-    call_seconds: float,
-    finished: int,
-    active: int,
-    compile_seconds: float,
-) -> bool:
-    """Whether taking `finished` of `active` seeds out of the batch saves more than its compile.
-
-    Saved: the calls the slowest running seed still needs (`behind` steps at the
-    `progress_per_call` of its last call) times the last call's seconds times the finished share
-    of the batch (a batch's work grows with its seeds; on a CPU in proportion, on a GPU less, so
-    this is the most it can save). Cost: `compile_seconds`, the last compile measured.
-    """
-    calls_left = behind / max(progress_per_call, 1)
-    return calls_left * call_seconds * finished / active > compile_seconds
-
-
 @dataclass(frozen=True)
 class RunOptions:
     """How a run is driven (not what it computes: that is `cemrl_jax.Config`)."""
@@ -62,9 +43,7 @@ class RunOptions:
     wandb_entity: str | None = None  # the W&B entity (user or team); null: W&B's default
     deterministic: bool = False  # --xla_gpu_deterministic_ops=true (set before JAX starts)
     compile_cache: str | None = DEFAULT_COMPILE_CACHE  # JAX's persistent compilation cache
-    # a finished seed leaves the vmapped batch (1 recompile) where that saves more than the
-    # compile costs (`retirement_pays`); always: whenever another seed has far to go; false: never
-    retire_seeds: bool | str = True
+    retire_seeds: bool = True  # a finished seed leaves the vmapped batch (1 recompile)
     # devices the seeds are sharded over (cemrl_jax.distributed): a count that divides num_seeds,
     # or auto (0): every device when num_seeds divides evenly over them, else one
     devices: int | str = "auto"
@@ -91,10 +70,6 @@ class RunOptions:
                 raise ValueError(
                     f"{field.name}={value!r} must be of type {kind}, got {type(value).__name__}"
                 )
-        if isinstance(self.retire_seeds, str) and self.retire_seeds != "always":
-            raise ValueError(
-                f"retire_seeds={self.retire_seeds!r} must be true, false or always"
-            )
         for name in ("num_seeds", "chunk", "keep_checkpoints", "pop_devices"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
@@ -237,24 +212,20 @@ class SeedBatch:
                     rows.append(row)
         return rows
 
-    def retire_finished(self, total_steps: np.ndarray, total: int, pays=None) -> bool:
+    def retire_finished(self, total_steps: np.ndarray, total: int) -> bool:
         """Takes the seeds that reached `total` steps out of the vmapped batch; True if it did.
 
         Under vmap a finished seed's generation still runs (its result is then discarded), and a
         generation lasts as long as its slowest seed's: TD3's seeds, whose episodes differ in
         length, drift apart by tens of thousands of steps, and the last one would go on paying for
         the others' episodes and updates. Retiring costs one compilation for the smaller batch, so
-        it happens only while a remaining seed has more than RETIRE_REMAINING of `total` to go,
-        and, where `pays` is given, only if `pays(finished, running)` (indices into seeds) says the
-        time it saves exceeds the compile (`retirement_pays`).
+        it happens only while a remaining seed has more than RETIRE_REMAINING of `total` to go.
         `total_steps`: [len(seeds)] counted steps of every seed.
         """
         finished = [i for i in self.active if total_steps[i] >= total]
         running = [i for i in self.active if total_steps[i] < total]
         behind = total - min((total_steps[i] for i in running), default=total)
         if not (finished and behind > RETIRE_REMAINING * total):
-            return False
-        if pays is not None and not pays(finished, running):
             return False
         for i in finished:
             row = self.active.index(i)

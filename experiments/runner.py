@@ -35,7 +35,6 @@ from cemrl_jax.envs import with_warp_worlds
 from cemrl_jax.logger import MetricsLogger, order_columns
 from cemrl_jax.memory import check_fits
 from cemrl_jax.train import make_trainer
-from experiments import driver as driver_module
 from experiments import rundir
 from experiments.checkpoints import (
     describe_complete,
@@ -131,14 +130,9 @@ class Runner:
         self.started = time.monotonic()
         self.last_checkpoint: int | None = None
         self.clock = GenerationClock()  # measured generation times (for a Ctrl-C's message)
-        # What a retirement would save and cost (`_retirement_pays`): the last call's seconds,
-        # each seed's steps in it, the last compile's seconds.
-        self.last_call_s, self.compile_s = 0.0, 0.0
-        self.last_progress = np.zeros(len(self.seeds), np.int64)
-        self.kept_finished: tuple[int, ...] = ()  # the finished seeds last said to stay
         # the seeds' states, those still training stacked (and sharded over num_devices)
         self.batch = SeedBatch(self.seeds, self.num_devices)
-        if options.several_processes and options.retire_seeds is not False:
+        if options.several_processes and options.retire_seeds:
             log.info("several processes: finished seeds stay in the batch (retire_seeds off)")
         try:
             if resume:
@@ -223,7 +217,6 @@ class Runner:
             self._retire_finished()  # a resumed run whose fast seeds are done compiles for the rest
             step = self._lower()
         step_time = time.monotonic() - start - init_time
-        self.compile_s = step_time  # what one more compile would cost (retirement)
         chunk = self.options.chunk
         parts = ([f"init {init_time:.1f} s"] if not self.resume else []) + [
             f"{chunk} generation{'s' if chunk > 1 else ''} {step_time:.1f} s"
@@ -246,33 +239,12 @@ class Runner:
         with jax.set_mesh(self.pop_mesh):
             return driver.lower(self.batch.state, self.budget).compile()
 
-    def _retire_finished(self, pays=None) -> bool:
+    def _retire_finished(self) -> bool:
         """See `SeedBatch.retire_finished`; off with retire_seeds=false."""
-        retire = self.options.retire_seeds is not False and not self.options.several_processes
+        retire = self.options.retire_seeds and not self.options.several_processes
         return retire and self.batch.retire_finished(
-            self.total_steps, self.config.total_steps, pays
+            self.total_steps, self.config.total_steps
         )
-
-    def _retirement_pays(self, finished: list[int], running: list[int]) -> bool:
-        """`driver.retirement_pays` from the last call (its seconds, each seed's progress) and the
-        last compile; a retirement that does not pay is said once per set of finished seeds."""
-        slowest = min(running, key=lambda i: self.total_steps[i])
-        behind = int(self.config.total_steps - self.total_steps[slowest])
-        progress = int(self.last_progress[slowest])
-        call_s = self.last_call_s
-        active = len(finished) + len(running)
-        if driver_module.retirement_pays(behind, progress, call_s, len(finished), active,
-                                         self.compile_s):
-            return True
-        if tuple(finished) != self.kept_finished:
-            self.kept_finished = tuple(finished)
-            saved = behind / max(progress, 1) * call_s * len(finished) / active
-            log.info(
-                f"{len(finished)} of {active} seeds reached {self.config.total_steps:,} steps: "
-                f"they stay in the batch (leaving it would save at most ~{saved:.0f} s, a "
-                f"compile costs ~{self.compile_s:.0f} s)"
-            )
-        return False
 
     # --- the loop ------------------------------------------------------------------------------
 
@@ -343,13 +315,10 @@ class Runner:
                 int(self.total_steps.max()) > self.config.start_steps
             )
             self.clock.start(learning)
-            call_start = time.monotonic()
             batch.state, metrics, final, prog = step(batch.state, self.budget)
             # [len(active), chunk] host copies (every process: a gather of the shards)
             metrics, final, prog = distributed.to_host((metrics, final, prog))
             self.clock.stop()
-            self.last_call_s = time.monotonic() - call_start
-            before = self.total_steps.copy()
             wall = round(self.wall_time, 3)
             rows = batch.rows(metrics, wall) + batch.rows(final, wall)  # final: after its last
             if self.logger is None and self.primary:
@@ -359,7 +328,6 @@ class Runner:
                 with rundir.doing("append to", self.run_dir / "metrics.csv"):
                     self.logger.log(rows)
             self.total_steps[batch.active] = prog["total_steps"]
-            self.last_progress = self.total_steps - before  # [len(seeds)] steps of this call
             self.generation = int(prog["generation"].max())  # an active seed ran every call
             bad = next((r for r in rows if int(r.get("nonfinite", 0)) != 0), None)
             if bad is not None:
@@ -371,13 +339,11 @@ class Runner:
             for row in rows:
                 self.returns[row["seed"]] = float(row.get("eval_return", math.nan))
             progress.update(self.total_steps.tolist(), self.generation, self.mean_return)
-            pays = None if self.options.retire_seeds == "always" else self._retirement_pays
-            if not self.done and self._retire_finished(pays):
+            if not self.done and self._retire_finished():
                 start = time.monotonic()
                 with compile_notice("compiling for the remaining seeds", None) as notice:
                     step = self._lower()
-                self.compile_s = time.monotonic() - start
-                log.info(f"compiled in {self.compile_s:.1f} s{notice.cache}")
+                log.info(f"compiled in {time.monotonic() - start:.1f} s{notice.cache}")
             every = self.options.checkpoint_every  # at multiples of it, also after a resume
             if (
                 every

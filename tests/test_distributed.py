@@ -161,7 +161,6 @@ def test_the_cli_on_2_devices_equals_1_device_to_float_rounding(tmp_path):
             "tensorboard=false",
             f"compile_cache={tmp_path / 'cache'}",
             f"hydra.run.dir={run_dir}",
-            "retire_seeds=always",  # the toy's compile outweighs what retiring saves
         ]
         result = cli(args, devices=2)
         assert result.returncode == 0, result.stderr

@@ -3,9 +3,7 @@ metrics, checkpoint and policy are those of a run that kept every seed in the ba
 and a run resumed after a retirement retires again before compiling and ends bit for bit the same.
 
 TD3 on `toy_edge` (episodes of 1 to 6 steps, one episode a generation): the two seeds cross the
-budget generations apart. RETIRE_REMAINING is lowered to 0 and `retire_seeds=always` so that any
-gap retires a seed; with `retire_seeds=true` the toy's compile (seconds) outweighs what its
-millisecond generations could save, and the seeds stay.
+budget generations apart. RETIRE_REMAINING is lowered to 0 so that any gap retires a seed.
 """
 
 from __future__ import annotations
@@ -81,7 +79,7 @@ def train(run_dir, retire, resume=False):
 def retired(tmp_path_factory):
     """(run dir, log, the seed that finished first, the other, the generation it retired at)."""
     run_dir = tmp_path_factory.mktemp("retire") / "retired"
-    log = train(run_dir, retire="always")
+    log = train(run_dir, retire=True)
     match = re.search(r"seed (\d) reached 240 steps: compiling for seed (\d) alone", log)
     assert match, log
     first, last = match.groups()
@@ -90,20 +88,14 @@ def retired(tmp_path_factory):
     return run_dir, log, first, last, retired_at
 
 
-@pytest.fixture(scope="module")
-def kept(tmp_path_factory):
-    """The run directory of CONFIG with retire_seeds off: every seed in the batch to the end."""
-    run_dir = tmp_path_factory.mktemp("retire") / "kept"
-    assert "compiling for" not in train(run_dir, retire=False)
-    return run_dir
-
-
-def test_a_retired_seed_changes_nothing_but_the_batch(retired, kept):
+def test_a_retired_seed_changes_nothing_but_the_batch(tmp_path, retired):
     """Until the retirement both runs are the same program: bit for bit the same rows. After it,
     the last seed runs in a batch of one, which rounds differently in the last bit (XLA's CPU
     kernels depend on the batch size), so its rows and state agree to float32 rounding; the
     retired seed's state is restored exactly, in its place."""
     run_dir, _, done_first, last, retired_at = retired
+    kept = tmp_path / "kept"
+    assert "compiling for" not in train(kept, retire=False)
 
     header, *rows = metrics_without_wall_time(run_dir)
     header_kept, *rows_kept = metrics_without_wall_time(kept)
@@ -143,35 +135,8 @@ def test_a_resumed_run_retires_before_compiling_and_ends_bit_for_bit(tmp_path, r
     for step in steps:
         if step > start:
             shutil.rmtree(copy / "checkpoints" / str(step))
-    log = train(copy, retire="always", resume=True)
+    log = train(copy, retire=True, resume=True)
     assert f"resuming {copy} at generation {start}" in log
     assert re.search(rf"compiling for seed {last} alone", log), log
     assert metrics_without_wall_time(copy) == metrics_without_wall_time(run_dir)
     assert_same_tree(final_checkpoint(copy).state, final_checkpoint(run_dir).state)
-
-
-def test_retirement_pays_only_when_it_saves_more_than_a_compile():
-    from experiments.driver import retirement_pays
-
-    # CEM on hopper, 10 seeds, this CPU: the first seed done with 219,094 steps to go for the
-    # slowest at ~9,000 a generation of 22 s: 24.3 generations x 22 s x 1/10 = 54 s < an 80 s
-    # compile; with 6 of 10 done at 151,901 to go: 16.9 x 22 x 6/10 = 223 s > 80 s.
-    assert not retirement_pays(219_094, 9_000, 22.0, 1, 10, 80.0)
-    assert retirement_pays(151_901, 9_000, 22.0, 6, 10, 80.0)
-    # TD3's laggard (2 of 3 done, 113k steps to go at 90-step rounds of 0.3 s): far more.
-    assert retirement_pays(113_000, 90, 0.3, 2, 3, 98.5)
-    assert not retirement_pays(1_000, 0, 1.0, 1, 2, 600.0)  # no progress counts as 1 step
-    from experiments.driver import RunOptions
-
-    with pytest.raises(ValueError, match="retire_seeds='sometimes' must be true, false or always"):
-        RunOptions(retire_seeds="sometimes")
-
-
-def test_seeds_stay_in_the_batch_where_a_retirement_would_not_pay(tmp_path, kept):
-    """The same toy run with the measured model: its compile costs more than its millisecond
-    generations could save, so the finished seed stays (said once) and the run is the one that
-    never retires, row for row."""
-    log = train(tmp_path / "model", retire=True)
-    assert "compiling for" not in log
-    assert len(re.findall(r"1 of 2 seeds reached 240 steps: they stay in the batch", log)) == 1
-    assert metrics_without_wall_time(tmp_path / "model") == metrics_without_wall_time(kept)
