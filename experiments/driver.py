@@ -23,7 +23,21 @@ from cemrl_jax import core, distributed
 log = logging.getLogger("experiments")
 
 DEFAULT_COMPILE_CACHE = "~/.cache/cemrl_jax/xla"
-RETIRE_REMAINING = 0.1  # finished seeds leave the batch while another has > 10% of its steps to go
+# A retirement costs one compile, and saves the finished seeds' share of every generation still to
+# run. In seed-generations (one seed's share of one generation), a compile costs ~36 of CEM on
+# hopper on 2 CPU cores (80 s against 2.2 s) and ~100 of CEM-TD3 on ant on an H100 (50 s against
+# ~0.5 s); finished seeds leave the batch only where they would otherwise run `retire_saving`
+# (RunOptions) more.
+
+
+def seed_generations_saved(slowest: int, finished: int, generation: int, total: int) -> float:
+    """The seed-generations that retiring `finished` seeds saves: the slowest running seed's
+    generations to go, at its mean counted steps a generation so far (`slowest` steps in
+    `generation` generations), times `finished`. Counted steps only, so a resumed run decides as
+    the uninterrupted one did. (The mean rate is below a late one, as early episodes end sooner:
+    on CEM's hopper run the estimate was ~1.3x the generations that followed.)"""
+    per_generation = max(slowest / max(generation, 1), 1.0)
+    return (total - slowest) / per_generation * finished
 
 
 @dataclass(frozen=True)
@@ -44,6 +58,9 @@ class RunOptions:
     deterministic: bool = False  # --xla_gpu_deterministic_ops=true (set before JAX starts)
     compile_cache: str | None = DEFAULT_COMPILE_CACHE  # JAX's persistent compilation cache
     retire_seeds: bool = True  # a finished seed leaves the vmapped batch (1 recompile)
+    # seed-generations a retirement must save to pay for its compile (seed_generations_saved;
+    # 0: finished seeds leave whenever another runs on)
+    retire_saving: int = 50
     # devices the seeds are sharded over (cemrl_jax.distributed): a count that divides num_seeds,
     # or auto (0): every device when num_seeds divides evenly over them, else one
     devices: int | str = "auto"
@@ -212,21 +229,27 @@ class SeedBatch:
                     rows.append(row)
         return rows
 
-    def retire_finished(self, total_steps: np.ndarray, total: int) -> bool:
+    def retire_finished(
+        self, total_steps: np.ndarray, total: int, generation: int, saving: float
+    ) -> bool:
         """Takes the seeds that reached `total` steps out of the vmapped batch; True if it did.
 
         Under vmap a finished seed's generation still runs (its result is then discarded), and a
         generation lasts as long as its slowest seed's: TD3's seeds, whose episodes differ in
         length, drift apart by tens of thousands of steps, and the last one would go on paying for
         the others' episodes and updates. Retiring costs one compilation for the smaller batch, so
-        it happens only while a remaining seed has more than RETIRE_REMAINING of `total` to go.
-        `total_steps`: [len(seeds)] counted steps of every seed.
+        it happens only where it saves `saving` seed-generations (`seed_generations_saved`).
+        `total_steps`: [len(seeds)] counted steps of every seed, after `generation` generations.
         """
         finished = [i for i in self.active if total_steps[i] >= total]
         running = [i for i in self.active if total_steps[i] < total]
-        behind = total - min((total_steps[i] for i in running), default=total)
-        if not (finished and behind > RETIRE_REMAINING * total):
+        if not (finished and running):
             return False
+        slowest = int(min(total_steps[i] for i in running))
+        saved = seed_generations_saved(slowest, len(finished), generation, total)
+        if saved < saving:
+            return False
+        behind = total - slowest
         for i in finished:
             row = self.active.index(i)
             self.retired[i] = self.one_seed(row)
@@ -240,7 +263,7 @@ class SeedBatch:
 
         log.info(
             f"{names(finished)} reached {total:,} steps: compiling for {names(running)} alone "
-            f"({int(behind):,} steps to go)"
+            f"({behind:,} steps to go, ~{saved:.0f} seed-generations saved)"
         )
         return True
 
@@ -255,7 +278,9 @@ class SeedBatch:
         seeds have retired, the most of them that the remaining seeds divide evenly."""
         count = distributed.fallback_devices(self.num_devices, len(self.active))
         if count != self.num_devices:
-            log.info(f"{len(self.active)} seeds left: sharded over {count} of the devices")
+            left = len(self.active)
+            seeds = f"{left} seed{'s' if left > 1 else ''}"
+            log.info(f"{seeds} left: sharded over {count} of the devices")
         return None if count == 1 else distributed.seed_mesh(count)
 
     def full_state(self):

@@ -243,7 +243,7 @@ class Runner:
         """See `SeedBatch.retire_finished`; off with retire_seeds=false."""
         retire = self.options.retire_seeds and not self.options.several_processes
         return retire and self.batch.retire_finished(
-            self.total_steps, self.config.total_steps
+            self.total_steps, self.config.total_steps, self.generation, self.options.retire_saving
         )
 
     # --- the loop ------------------------------------------------------------------------------

@@ -144,11 +144,11 @@ def test_bad_device_counts_are_refused_in_one_line_before_compiling(tmp_path, ar
 
 
 def test_the_cli_on_2_devices_equals_1_device_to_float_rounding(tmp_path):
-    """`devices=2 num_seeds=2` (one seed a device; after the first seed retires the other runs
-    alone), and `pop_devices=2` (each population split over both), against `devices=1`: the same
-    rows and counters; the floats of the first
-    CLOSE_GENERATIONS generations within 1e-4 (the driver compiled for several devices rounds the
-    gradients' sums differently on CPU, and training then amplifies the difference)."""
+    """`devices=2 num_seeds=2` (one seed a device; after the first seed retires, `retire_saving=0`,
+    the other runs alone on one device), and `pop_devices=2` (each population split over both),
+    against `devices=1`: the same rows and counters; the floats of the first CLOSE_GENERATIONS
+    generations within 1e-4 (the driver compiled for several devices rounds the gradients' sums
+    differently on CPU, and training then amplifies the difference)."""
     from conftest import metrics_without_wall_time
 
     runs = {}
@@ -159,11 +159,14 @@ def test_the_cli_on_2_devices_equals_1_device_to_float_rounding(tmp_path):
             *CLI_TINY_ARGS,
             *placement,
             "tensorboard=false",
+            "retire_saving=0",
             f"compile_cache={tmp_path / 'cache'}",
             f"hydra.run.dir={run_dir}",
         ]
         result = cli(args, devices=2)
         assert result.returncode == 0, result.stderr
+        if devices == 2:
+            assert "1 seed left: sharded over 1 of the devices" in result.stdout + result.stderr
         runs[devices] = metrics_without_wall_time(run_dir)
     header, *one = runs[1]
     exact = [header.index(c) for c in ("seed", "generation", "env_steps", "final_eval")]

@@ -3,7 +3,8 @@ metrics, checkpoint and policy are those of a run that kept every seed in the ba
 and a run resumed after a retirement retires again before compiling and ends bit for bit the same.
 
 TD3 on `toy_edge` (episodes of 1 to 6 steps, one episode a generation): the two seeds cross the
-budget generations apart. RETIRE_REMAINING is lowered to 0 so that any gap retires a seed.
+budget generations apart. `retire_saving=0` lets any gap retire a seed; the rule itself is checked
+on its own numbers.
 """
 
 from __future__ import annotations
@@ -60,15 +61,14 @@ def train(run_dir, retire, resume=False):
         tensorboard=False,
         compile_cache=None,
         retire_seeds=retire,
+        retire_saving=0,
     )
     handler, root = LogText(), logging.getLogger()
     root.addHandler(handler)
     level = root.level
     root.setLevel(logging.INFO)
     try:
-        with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(driver, "RETIRE_REMAINING", 0.0)
-            assert runner.run(CONFIG, options, run_dir, resume=resume) == runner.EXIT_OK
+        assert runner.run(CONFIG, options, run_dir, resume=resume) == runner.EXIT_OK
     finally:
         root.removeHandler(handler)
         root.setLevel(level)
@@ -140,3 +140,32 @@ def test_a_resumed_run_retires_before_compiling_and_ends_bit_for_bit(tmp_path, r
     assert re.search(rf"compiling for seed {last} alone", log), log
     assert metrics_without_wall_time(copy) == metrics_without_wall_time(run_dir)
     assert_same_tree(final_checkpoint(copy).state, final_checkpoint(run_dir).state)
+
+
+def test_a_retirement_must_save_more_than_its_compile_costs():
+    """The rule on the numbers of CEM's hopper run (10 seeds, 1M steps), where a compile cost ~36
+    seed-generations: with one seed done at generation 138 and the slowest at 780,906 steps (~5.7k a
+    generation), it has ~38.6 generations to go: 38.6 seed-generations saved, no compile. With two
+    done at generation 142 and the slowest at 810,288, 2 x 33.2: they leave."""
+    from experiments import driver
+
+    one_done = driver.seed_generations_saved(780_906, 1, 138, 1_000_000)
+    assert one_done == pytest.approx(219_094 / (780_906 / 138))
+    saving = driver.RunOptions().retire_saving
+    assert one_done < saving
+    two_done = driver.seed_generations_saved(810_288, 2, 142, 1_000_000)
+    assert two_done == pytest.approx(2 * 189_712 / (810_288 / 142))
+    assert two_done > saving
+    # generation 0 or a seed with no steps yet: one step a generation, never a division by 0
+    assert driver.seed_generations_saved(0, 1, 0, 100) == pytest.approx(100.0)
+
+    batch = driver.SeedBatch([0, 1, 2, 3])
+    batch.state = {"x": np.arange(4.0)}
+    steps = np.array([1_000_000, 760_000, 800_000, 900_000])
+    # the slowest at 760k after 10 generations (76k a generation): ~3.2 to go: stays
+    assert not batch.retire_finished(steps, 1_000_000, 10, saving)
+    assert batch.active == [0, 1, 2, 3]
+    # after 200 generations (3.8k a generation): ~63 to go: seed 0 leaves
+    assert batch.retire_finished(steps, 1_000_000, 200, saving)
+    assert batch.active == [1, 2, 3] and batch.retired[0]["x"] == 0.0
+    np.testing.assert_array_equal(batch.state["x"], [1.0, 2.0, 3.0])
