@@ -145,7 +145,7 @@ def test_a_resumed_run_retires_before_compiling_and_ends_bit_for_bit(tmp_path, r
 def test_a_retirement_must_save_more_than_its_compile_costs():
     """The rule on the numbers of CEM's hopper run (10 seeds, 1M steps), where a compile cost ~36
     seed-generations: with one seed done at generation 138 and the slowest at 780,906 steps (~5.7k a
-    generation), it has ~38.6 generations to go: 38.6 seed-generations saved, no compile. With two
+    generation), it has ~38.7 generations to go: 38.7 seed-generations saved, no compile. With two
     done at generation 142 and the slowest at 810,288, 2 x 33.2: they leave."""
     from experiments import driver
 
