@@ -90,10 +90,9 @@ class RunOptions:
         for name in ("num_seeds", "chunk", "keep_checkpoints", "pop_devices"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
-        if self.seed < 0:
-            raise ValueError(f"seed={self.seed} must be >= 0")
-        if self.checkpoint_every < 0:
-            raise ValueError(f"checkpoint_every={self.checkpoint_every} must be >= 0")
+        for name in ("seed", "checkpoint_every", "retire_saving"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
         if self.devices != distributed.AUTO and (isinstance(self.devices, str) or self.devices < 0):
             raise ValueError(f"devices={self.devices!r} must be a count >= 1, or auto (or 0)")
         if self.num_processes < 0:

@@ -169,3 +169,10 @@ def test_a_retirement_must_save_more_than_its_compile_costs():
     assert batch.retire_finished(steps, 1_000_000, 200, saving)
     assert batch.active == [1, 2, 3] and batch.retired[0]["x"] == 0.0
     np.testing.assert_array_equal(batch.state["x"], [1.0, 2.0, 3.0])
+
+
+def test_a_negative_retire_saving_is_refused():
+    from experiments import driver
+
+    with pytest.raises(ValueError, match=r"^retire_saving=-1 must be >= 0"):
+        driver.RunOptions(retire_saving=-1)
