@@ -215,15 +215,47 @@ def _relative(path: Path) -> str:
         return str(path)
 
 
+LAUNCHES = "launches.txt"  # in a run directory: one line per launch, "<date> <commit> <how>"
+
+
+def head_commit() -> str | None:
+    """The checkout's short commit, or None outside a git checkout."""
+    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                          text=True).stdout.strip() or None
+
+
+def record_launch(run_dir: Path, how: str) -> None:
+    """Append this launch (`how`: started | resumed) to the run's launch record, with the date and
+    the commit that trains it."""
+    with open(run_dir / LAUNCHES, "a") as f:
+        f.write(f"{datetime.date.today().isoformat()} {head_commit() or '-'} {how}\n")
+
+
+def trained_by(run_dir: Path, previous: Path) -> tuple[str | None, str | None]:
+    """(commits, date) of the code that trained a run: its launches' distinct commits in order
+    ("a1b2c3d, e4f5a6b" for a run resumed under a newer commit) and the first launch's date.
+    Without a launch record, an earlier collection's values (`previous`, the results JSON) stand;
+    without either, today's checkout and date."""
+    lines = [line.split() for line in (run_dir / LAUNCHES).read_text().splitlines()
+             if line.strip()] if (run_dir / LAUNCHES).is_file() else []
+    if lines:
+        commits = [c for c in dict.fromkeys(line[1] for line in lines if len(line) > 1)
+                   if c != "-"]
+        return ", ".join(commits) or None, lines[0][0]
+    if previous.is_file():
+        old = json.loads(previous.read_text())
+        return old.get("commit"), old.get("date")
+    return head_commit(), datetime.date.today().isoformat()
+
+
 def collect(args, env: str, name: str, run_dir: Path) -> dict:
     """`--results/<env>-<name>.json`: what the report reads of one run."""
     algo, variant = split_run(name)
     scores = final_scores(run_dir)
     values = np.array(list(scores.values()), float)
     summary = summarize(str(run_dir))
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip() or None
     out = Path(args.results)
+    commit, date = trained_by(run_dir, out / f"{env}-{name}.json")
     # The curves travel with the results: a copy of the run's config and metrics (small), from
     # which the report draws its figures on any machine.
     copy = out / f"{env}-{name}"
@@ -241,8 +273,8 @@ def collect(args, env: str, name: str, run_dir: Path) -> dict:
         "median": float(np.median(values)) if len(values) else None,
         "curves": summary.get("curves", {}), "device": summary.get("device"),
         "compile_s": summary.get("compile_s"), "train_s": summary.get("train_s"),
-        "steps": summary.get("steps"), "commit": commit,
-        "date": datetime.date.today().isoformat(), "run_dir": _relative(run_dir),
+        "steps": summary.get("steps"), "commit": commit, "date": date,
+        "run_dir": _relative(run_dir),
     }
     (out / f"{env}-{name}.json").write_text(json.dumps(result, indent=1))
     return result
@@ -272,7 +304,9 @@ def run_plan(args) -> list[dict]:
             continue
         cmd = command(args, env, name, run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
-        print(f"{env} {name}: {'resumed' if 'resume=' in cmd[-1] else 'started'}", flush=True)
+        how = "resumed" if "resume=" in cmd[-1] else "started"
+        record_launch(run_dir, how)
+        print(f"{env} {name}: {how}", flush=True)
         env_vars = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
         with open(run_dir / "stdout.txt", "a") as out:
             proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env_vars)

@@ -32,6 +32,10 @@ def test_a_plan_runs_collects_and_then_skips_what_is_done(tmp_path, capsys):
     assert result["mean"] == float(values.mean()) and result["median"] == float(np.median(values))
     assert all(float(r["env_steps"]) >= 400 for r in rows if r["final_eval"] in ("1", "True"))
 
+    launches = (tmp_path / "runs" / "toy_terminating-cem" / reproduce.LAUNCHES).read_text()
+    assert launches.split()[1:] == [reproduce.head_commit() or "-", "started"]
+    assert result["commit"] == reproduce.head_commit() and result["date"] == launches.split()[0]
+
     reproduce.main(args)  # again: nothing to run
     out = capsys.readouterr().out
     assert "toy_terminating cem: done" in out and "started" not in out
@@ -56,6 +60,21 @@ def test_a_plan_runs_collects_and_then_skips_what_is_done(tmp_path, capsys):
     assert (tmp_path / "results" / "figures" / "toy_terminating.png").stat().st_size > 1000
     row = next(line for line in text.splitlines() if line.startswith("| toy_terminating | CEM |"))
     assert "| 2 | CPU |" in row and "episode_length=" in row
+
+
+def test_a_result_names_the_commits_that_trained_it_not_the_one_that_collected_it(tmp_path):
+    run, results = tmp_path / "run", tmp_path / "results.json"
+    run.mkdir()
+    # No launch record, no earlier collection: today's checkout.
+    assert reproduce.trained_by(run, results)[0] == reproduce.head_commit()
+    # An earlier collection's values stand where the run directory has no record.
+    results.write_text(json.dumps({"commit": "0000001", "date": "2026-01-02"}))
+    assert reproduce.trained_by(run, results) == ("0000001", "2026-01-02")
+    # A run started under one commit and resumed under two more (one of them twice).
+    (run / reproduce.LAUNCHES).write_text(
+        "2026-03-01 aaaaaaa started\n2026-03-02 bbbbbbb resumed\n"
+        "2026-03-02 bbbbbbb resumed\n2026-03-04 ccccccc resumed\n")
+    assert reproduce.trained_by(run, results) == ("aaaaaaa, bbbbbbb, ccccccc", "2026-03-01")
 
 
 def test_each_environment_gets_its_settings_and_a_set_of_the_same_key_wins(tmp_path):
