@@ -30,14 +30,33 @@ DEFAULT_COMPILE_CACHE = "~/.cache/cemrl_jax/xla"
 # (RunOptions) more.
 
 
+def generations_to_go(steps: int, generation: int, total: int) -> float:
+    """A running seed's generations to the budget `total`, at its mean counted steps a generation
+    so far (`steps` in `generation` generations; at least one step a generation). Counted steps
+    only, so a resumed run estimates as the uninterrupted one did. (The mean rate is below a late
+    one, as early episodes end sooner: on CEM's hopper run the estimate was ~1.3x the generations
+    that followed.)"""
+    return (total - steps) / max(steps / max(generation, 1), 1.0)
+
+
 def seed_generations_saved(slowest: int, finished: int, generation: int, total: int) -> float:
     """The seed-generations that retiring `finished` seeds saves: the slowest running seed's
-    generations to go, at its mean counted steps a generation so far (`slowest` steps in
-    `generation` generations), times `finished`. Counted steps only, so a resumed run decides as
-    the uninterrupted one did. (The mean rate is below a late one, as early episodes end sooner:
-    on CEM's hopper run the estimate was ~1.3x the generations that followed.)"""
-    per_generation = max(slowest / max(generation, 1), 1.0)
-    return (total - slowest) / per_generation * finished
+    generations to go (`generations_to_go`, `slowest` its steps) times `finished`."""
+    return generations_to_go(slowest, generation, total) * finished
+
+
+def worth_waiting(finished: int, running: list[int], generation: int, total: int,
+                  saving: float) -> bool:
+    """Whether `finished` seeds had better wait for another running seed to finish and leave
+    with it: one compile instead of two. That holds for a running seed (not the slowest) whose
+    generations to go cost the finished ones less than a compile (`saving` seed-generations)
+    when they ride along, and that would, finishing alone, be retired itself (the slowest still
+    `saving` generations behind it). Seeds finish in clusters: on CEM's walker2d run, 5 of 10
+    finished within 17 generations while the last two had ~75 and ~140 to go.
+    `running`: the running seeds' counted steps."""
+    gens = sorted(generations_to_go(steps, generation, total) for steps in running)
+    slowest = gens[-1]
+    return any(finished * g < saving and slowest - g >= saving for g in gens[:-1])
 
 
 @dataclass(frozen=True)
@@ -237,7 +256,8 @@ class SeedBatch:
         generation lasts as long as its slowest seed's: TD3's seeds, whose episodes differ in
         length, drift apart by tens of thousands of steps, and the last one would go on paying for
         the others' episodes and updates. Retiring costs one compilation for the smaller batch, so
-        it happens only where it saves `saving` seed-generations (`seed_generations_saved`).
+        it happens only where it saves `saving` seed-generations (`seed_generations_saved`), and
+        not while another seed about to finish could leave with them (`worth_waiting`).
         `total_steps`: [len(seeds)] counted steps of every seed, after `generation` generations.
         """
         finished = [i for i in self.active if total_steps[i] >= total]
@@ -246,7 +266,8 @@ class SeedBatch:
             return False
         slowest = int(min(total_steps[i] for i in running))
         saved = seed_generations_saved(slowest, len(finished), generation, total)
-        if saved < saving:
+        steps = [int(total_steps[i]) for i in running]
+        if saved < saving or worth_waiting(len(finished), steps, generation, total, saving):
             return False
         behind = total - slowest
         for i in finished:

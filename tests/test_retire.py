@@ -171,6 +171,42 @@ def test_a_retirement_must_save_more_than_its_compile_costs():
     np.testing.assert_array_equal(batch.state["x"], [1.0, 2.0, 3.0])
 
 
+def test_finished_seeds_wait_for_one_about_to_finish_and_leave_together():
+    """CEM's walker2d run (10 seeds, 1M steps) on its logged steps: seeds finish in a cluster
+    while the last ones are far behind. Retiring each as it finished cost 8 compiles (~115 s
+    each on 2 CPU cores); waiting for the next finisher, where its generations to go cost the
+    finished seeds less than a compile, makes it 2 (7 seeds at generation 185, 1 at 193)."""
+    from experiments import driver
+
+    saving = driver.RunOptions().retire_saving
+    # Generation 184: six seeds done; seed 1 at 994,425 (~5.4k a generation) has ~1.0 to go:
+    # 6 x 1.0 seed-generations of riding along beat a compile, and the slowest (468,162: ~209
+    # to go) is far enough behind seed 1 that seed 1 would leave alone later: wait.
+    running = [657_774, 994_425, 468_162, 941_296]
+    assert driver.generations_to_go(994_425, 184, 1_000_000) == pytest.approx(
+        5_575 / (994_425 / 184))
+    assert driver.seed_generations_saved(468_162, 6, 184, 1_000_000) > saving
+    assert driver.worth_waiting(6, running, 184, 1_000_000, saving)
+    # Generation 185: seven done; the nearest, seed 8 at 947,919, has ~10.2 to go: 7 x 10.2 > 50.
+    assert not driver.worth_waiting(7, [663_894, 471_259, 947_919], 185, 1_000_000, saving)
+    # Never wait for a seed that would not leave alone: the slowest is within `saving` of it.
+    assert not driver.worth_waiting(1, [990_000, 985_000], 100, 1_000_000, saving)
+    # retire_saving=0 never waits.
+    assert not driver.worth_waiting(6, running, 184, 1_000_000, 0)
+
+    batch = driver.SeedBatch([0, 1, 2, 3])
+    batch.state = {"x": np.arange(4.0)}
+    # seed 0 done, seed 1 ~1 generation from the end, seed 3 ~400 behind: seed 0 waits ...
+    steps = np.array([1_000_000, 995_000, 800_000, 500_000])
+    assert not batch.retire_finished(steps, 1_000_000, 200, saving)
+    assert batch.active == [0, 1, 2, 3]
+    # ... and leaves with seed 1 a generation later.
+    steps = np.array([1_000_000, 1_000_010, 804_000, 502_500])
+    assert batch.retire_finished(steps, 1_000_000, 201, saving)
+    assert batch.active == [2, 3] and sorted(batch.retired) == [0, 1]
+    np.testing.assert_array_equal(batch.state["x"], [2.0, 3.0])
+
+
 def test_a_negative_retire_saving_is_refused():
     from experiments import driver
 
