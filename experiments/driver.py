@@ -51,8 +51,8 @@ def worth_waiting(finished: int, running: list[int], generation: int, total: int
     with it: one compile instead of two. That holds for a running seed (not the slowest) whose
     generations to go cost the finished ones less than a compile (`saving` seed-generations)
     when they ride along, and that would, finishing alone, be retired itself (the slowest still
-    `saving` generations behind it). Seeds finish in clusters: on CEM's walker2d run, 5 of 10
-    finished within 17 generations while the last two had ~75 and ~140 to go.
+    `saving` generations behind it). Seeds finish in clusters: on CEM's walker2d run, 8 of 10
+    finished within 44 generations (149-193) while the last two still had ~75 and ~200 to go.
     `running`: the running seeds' counted steps."""
     gens = sorted(generations_to_go(steps, generation, total) for steps in running)
     slowest = gens[-1]
