@@ -236,12 +236,12 @@ def trained_by(run_dir: Path, previous: Path) -> tuple[str | None, str | None]:
     ("a1b2c3d, e4f5a6b" for a run resumed under a newer commit) and the first launch's date.
     Without a launch record, an earlier collection's values (`previous`, the results JSON) stand;
     without either, today's checkout and date."""
-    lines = [line.split() for line in (run_dir / LAUNCHES).read_text().splitlines()
-             if line.strip()] if (run_dir / LAUNCHES).is_file() else []
-    if lines:
-        commits = [c for c in dict.fromkeys(line[1] for line in lines if len(line) > 1)
-                   if c != "-"]
-        return ", ".join(commits) or None, lines[0][0]
+    record = run_dir / LAUNCHES
+    lines = record.read_text().splitlines() if record.is_file() else []
+    launches = [f for f in map(str.split, lines) if len(f) == 3]  # date, commit, how
+    if launches:
+        commits = dict.fromkeys(commit for _, commit, _ in launches if commit != "-")
+        return ", ".join(commits) or None, launches[0][0]
     if previous.is_file():
         old = json.loads(previous.read_text())
         return old.get("commit"), old.get("date")

@@ -54,9 +54,8 @@ def worth_waiting(finished: int, running: list[int], generation: int, total: int
     `saving` generations behind it). Seeds finish in clusters: on CEM's walker2d run, 8 of 10
     finished within 44 generations (149-193) while the last two still had ~75 and ~200 to go.
     `running`: the running seeds' counted steps."""
-    gens = sorted(generations_to_go(steps, generation, total) for steps in running)
-    slowest = gens[-1]
-    return any(finished * g < saving and slowest - g >= saving for g in gens[:-1])
+    *others, last = sorted(generations_to_go(steps, generation, total) for steps in running)
+    return any(finished * g < saving and last - g >= saving for g in others)
 
 
 @dataclass(frozen=True)
