@@ -11,6 +11,12 @@ Every row is held against the floor measured as wide as it runs (`benchmarks.flo
 a 10-seed generation against a 10-seed floor. The per-phase breakdown runs for `--phase-seeds`
 (default 1), each phase vmapped over that many seeds.
 
+`--variants` times several settings end to end in one process, on the same card, one row per
+(seeds, variant); each variant is a set of Config overrides on top of `--set`:
+
+    python -m benchmarks.throughput --envs ant --seeds 1,10 --no-phases --no-baseline \
+        --variants "default;presample_draws=true flat_optimizer=true;physics=warp"
+
 Scaling rows (`--pops 100,1000`) keep `num_learners=5` and time the phases that grow with the
 population (rollouts, buffer insert, CEM); the gradient phase does not depend on it.
 """
@@ -18,6 +24,7 @@ population (rollouts, buffer insert, CEM); the gradient phase does not depend on
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -235,34 +242,59 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-baseline", action="store_true")
     parser.add_argument("--no-floors", action="store_true",
                         help="skip the measured floors (rows then have no x_floor)")
+    parser.add_argument("--variants", default="default",
+                        help="';'-separated sets of Config overrides timed end to end side by "
+                             "side in this process, e.g. 'default;presample_draws=true "
+                             "flat_optimizer=true' (floors, phases and the baseline measure the "
+                             "--set settings alone: put default first)")
     return parser
+
+
+def parse_variants(text: str) -> list[tuple[str, dict]]:
+    """`"default;presample_draws=true flat_optimizer=true"` -> [(label, overrides), ...]."""
+    variants = []
+    for label in (v.strip() for v in text.split(";")):
+        if label:
+            variants.append((label, {} if label == "default" else parse_overrides(label.split())))
+    if not variants:
+        raise SystemExit("--variants names no variant")
+    return variants
 
 
 def main(argv=None):
     args = make_parser().parse_args(argv)
     overrides = parse_overrides(args.set)
 
+    variants = parse_variants(args.variants)
     seeds = tuple(map(int, args.seeds.split(",")))
     phase_seeds = tuple(map(int, args.phase_seeds.split(",")))
     rows, phase_rows, base_rows = [], [], []
     for name in args.envs.split(","):
         config = Config(env=name, backend=args.backend, loop_unroll=args.loop_unroll, **overrides)
         env = env_from_config(config)
+        for label, changes in variants:  # every variant checked before anything compiles
+            unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(Config)})
+            if unknown:
+                raise SystemExit(f"--variants {label!r}: unknown Config keys {unknown}")
+            config.replace(**changes)
         floors = {}
         for n in () if args.no_floors else sorted({*seeds, *phase_seeds}):
             floors[n] = measured_floors(config, env, n)
             print({"env": name, "floor_seeds": n,  # printed now: kept if the job is stopped
                    **{k.replace("_s", "_floor_s"): v for k, v in floors[n].items()}}, flush=True)
         for num_seeds in seeds:
-            r = end_to_end(config, num_seeds, args.generations)
-            floor_gen = sum(floors[num_seeds].values()) if num_seeds in floors else None
-            rows.append({"env": name, "seeds": num_seeds, "pop": config.pop_size, **r,
-                         "gen_floor_s": floor_gen,
-                         "x_floor": r["gen_s"] / floor_gen if floor_gen else None})
-            print(rows[-1], flush=True)
+            for label, changes in variants:
+                r = end_to_end(config.replace(**changes), num_seeds, args.generations)
+                floor_gen = sum(floors[num_seeds].values()) if num_seeds in floors else None
+                rows.append({"env": name, "variant": label, "seeds": num_seeds,
+                             "pop": config.pop_size, **r, "gen_floor_s": floor_gen,
+                             "x_floor": r["gen_s"] / floor_gen if floor_gen else None})
+                print(rows[-1], flush=True)
+                write_json(args.json, {"end_to_end": rows, "loop_unroll": args.loop_unroll})
         if not args.no_baseline:
             b = baseline(config)
-            mine = sorted((r for r in rows if r["env"] == name), key=lambda r: r["seeds"])
+            mine = sorted((r for r in rows if r["env"] == name and r["variant"] == variants[0][0]),
+                          key=lambda r: r["seeds"])
             ours = mine[0]["gen_s"]  # the fewest seeds; the baseline runs one
             base_rows.append({"env": name, **b, "ours_gen_s": ours,
                               "speedup": b["baseline_gen_s"] / ours,
@@ -289,7 +321,7 @@ def main(argv=None):
 
     print(header())
     print(f"loop_unroll={args.loop_unroll}\n")
-    print(table(rows, ["env", "seeds", "pop", "compile_s", "gen_s", "env_steps_per_s",
+    print(table(rows, ["env", "variant", "seeds", "pop", "compile_s", "gen_s", "env_steps_per_s",
                        "run_1M_s", "gen_floor_s", "x_floor"]))
     if phase_rows:
         print()

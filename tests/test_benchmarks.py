@@ -155,6 +155,40 @@ def test_throughput_compares_each_seed_count_with_its_own_floor(monkeypatch, cap
         phase["gradient_phase_s"] - phase["critic_blocks_s"])
 
 
+def test_throughput_variants_time_each_config_side_by_side(monkeypatch, capsys, tmp_path):
+    """`--variants`: one row per (seeds, variant), each timed with its own overrides on top of
+    `--set`; a misspelt key stops the benchmark before anything is timed."""
+    import json
+
+    from benchmarks import throughput
+
+    timed = []
+
+    def end_to_end(config, num_seeds, generations):
+        timed.append((num_seeds, config.presample_draws, config.flat_optimizer,
+                      config.episode_length))
+        return {"compile_s": 1.0, "gen_s": 2.0 + len(timed), "counted_steps_per_gen": 100.0,
+                "env_steps_per_s": 1.0, "run_1M_s": 3.0}
+
+    monkeypatch.setattr(throughput, "end_to_end", end_to_end)
+    out_json = tmp_path / "tp.json"
+    args = ["--envs", "toy", "--seeds", "1,3", "--no-phases", "--no-baseline", "--no-floors",
+            "--set", *_TINY_SET, "--json", str(out_json)]
+    throughput.main([*args, "--variants", "default; presample_draws=true flat_optimizer=true"])
+    assert timed == [(1, False, False, 10), (1, True, True, 10),
+                     (3, False, False, 10), (3, True, True, 10)]
+    rows = json.loads(out_json.read_text())["end_to_end"]
+    assert [(r["seeds"], r["variant"]) for r in rows] == [
+        (1, "default"), (1, "presample_draws=true flat_optimizer=true"),
+        (3, "default"), (3, "presample_draws=true flat_optimizer=true")]
+    assert "| toy | presample_draws=true flat_optimizer=true | 3 |" in capsys.readouterr().out
+
+    timed.clear()
+    with pytest.raises(SystemExit, match="unknown Config keys \\['presample_draw'\\]"):
+        throughput.main([*args, "--variants", "default;presample_draw=true"])
+    assert timed == []
+
+
 def test_floor_rows_name_their_seeds_and_batch():
     from benchmarks import floor
     from cemrl_jax import Config
