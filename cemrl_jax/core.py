@@ -233,11 +233,16 @@ def step_within_budget(step, state, budget) -> tuple[Any, Metrics, jax.Array]:
     """One generation of a seed within the budget; a seed past it keeps its state (zero metrics).
 
     Returns (state, metrics, active): `active` [] bool says the generation ran.
+
+    Written as a select, not a `lax.cond`: the driver vmaps this over seeds, where `active` is
+    batched and a cond becomes a select of both branches anyway, but one that first broadcasts
+    every constant the step closes over (the physics model among them) over the seeds; MuJoCo
+    Warp's `custom_vmap` refuses a batched model.
     """
     active = within_budget(state, budget)
-    shapes = jax.eval_shape(step, state)[1]
-    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-    new_state, metrics = jax.lax.cond(active, step, lambda s: (s, zeros), state)
+    new_state, metrics = step(state)
+    new_state = jax.tree.map(lambda new, old: jnp.where(active, new, old), new_state, state)
+    metrics = jax.tree.map(lambda m: jnp.where(active, m, jnp.zeros_like(m)), metrics)
     return new_state, metrics, active
 
 

@@ -133,6 +133,29 @@ def check_one_process_matches(out: str, per_device: int, num_seeds: int) -> None
     assert not bad, f"{len(bad)} of {len(ref)} leaves differ from one process"
 
 
+def check_refusals(cases_json: str) -> None:
+    """`python -m experiments.run <args>` in this process for every case of `cases_json` (a list
+    of argument lists), one after another: prints one JSON line a case with the exit status and
+    what it wrote (one process for all of them: the forced devices and the imports once)."""
+    import contextlib
+    import io
+    import json
+
+    from hydra.core.global_hydra import GlobalHydra
+
+    from experiments import run
+
+    for args in json.loads(cases_json):
+        out, err, status = io.StringIO(), io.StringIO(), 0
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                run.main(args)
+            except SystemExit as e:
+                status = e.code
+        GlobalHydra.instance().clear()
+        print(json.dumps({"status": status, "stdout": out.getvalue(), "stderr": err.getvalue()}))
+
+
 def trainer_obs_size(config) -> int:
     from cemrl_jax import make_trainer
 
@@ -149,6 +172,8 @@ if __name__ == "__main__":
         check_one_process_matches(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
     elif check == "population":
         check_population_over_devices(4)
+    elif check == "refusals":
+        check_refusals(sys.argv[2])
     elif check == "checkpoint":
         check_checkpoint_across_device_counts(sys.argv[2])
     else:

@@ -126,6 +126,7 @@ def test_throughput_compares_each_seed_count_with_its_own_floor(monkeypatch, cap
 
     env_batches, learner_seeds = [], []
     real_env, real_learner = throughput.env_step_seconds, throughput.learner_step_seconds
+    real_end_to_end = throughput.end_to_end
 
     def env_step_seconds(env, batch, steps=200):
         env_batches.append(batch)
@@ -135,8 +136,15 @@ def test_throughput_compares_each_seed_count_with_its_own_floor(monkeypatch, cap
         learner_seeds.append(num_seeds)
         return real_learner(config, obs_size, action_size, steps=20, num_seeds=num_seeds)
 
+    def end_to_end(config, num_seeds, generations):  # one seed count timed for real
+        if num_seeds == 1:
+            return real_end_to_end(config, num_seeds, generations)
+        return {"compile_s": 1.0, "gen_s": 0.5, "counted_steps_per_gen": 100.0,
+                "env_steps_per_s": 1.0, "run_1M_s": 3.0}
+
     monkeypatch.setattr(throughput, "env_step_seconds", env_step_seconds)
     monkeypatch.setattr(throughput, "learner_step_seconds", learner_step_seconds)
+    monkeypatch.setattr(throughput, "end_to_end", end_to_end)
     throughput.main(["--envs", "toy", "--seeds", "1,2", "--phase-seeds", "2", "--pops", "10",
                      "--generations", "1", "--repeats", "1", "--loop-unroll", "1",
                      "--no-baseline", "--set", *_TINY_SET])

@@ -119,28 +119,45 @@ def test_the_device_rule_in_one_line():
     assert [distributed.fallback_devices(4, n) for n in (4, 3, 2, 1, 6)] == [4, 3, 2, 1, 3]
 
 
-@pytest.mark.parametrize(
-    "args, message",
-    [
-        (["num_seeds=4", "devices=3"], "error: num_seeds=4 does not divide evenly over devices=3"),
-        (["num_seeds=4", "devices=8"], "error: devices=8 but JAX sees 4 devices (cpu)"),
-        (["devices=abc"], "error: devices='abc' must be a count >= 1, or auto"),
-        (["pop_devices=3"], "error: pop_size=4 does not divide evenly over pop_devices=3"),
-        (["pop_devices=8"], "error: pop_devices=8 but JAX sees 4 devices (cpu)"),
-        (["devices=2", "pop_devices=2"], "error: devices=2 and pop_devices=2: shard the seeds or"),
-        (["num_processes=2"], "error: num_processes=2 needs process_id=<0..1> and coordinator="),
-        (
-            ["num_processes=2", "process_id=2", "coordinator=localhost:1"],
-            "error: process_id=2 must be in [0, 2)",
-        ),
-    ],
-)
-def test_bad_device_counts_are_refused_in_one_line_before_compiling(tmp_path, args, message):
-    result = cli([*CLI_TINY_ARGS, *args, f"hydra.run.dir={tmp_path / 'run'}"], devices=4)
-    assert result.returncode == 2, result.stderr
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith(message), result.stderr
-    assert "compiling" not in result.stdout + result.stderr
+REFUSALS = [
+    (["num_seeds=4", "devices=3"], "error: num_seeds=4 does not divide evenly over devices=3"),
+    (["num_seeds=4", "devices=8"], "error: devices=8 but JAX sees 4 devices (cpu)"),
+    (["devices=abc"], "error: devices='abc' must be a count >= 1, or auto"),
+    (["pop_devices=3"], "error: pop_size=4 does not divide evenly over pop_devices=3"),
+    (["pop_devices=8"], "error: pop_devices=8 but JAX sees 4 devices (cpu)"),
+    (["devices=2", "pop_devices=2"], "error: devices=2 and pop_devices=2: shard the seeds or"),
+    (["num_processes=2"], "error: num_processes=2 needs process_id=<0..1> and coordinator="),
+    (
+        ["num_processes=2", "process_id=2", "coordinator=localhost:1"],
+        "error: process_id=2 must be in [0, 2)",
+    ),
+]
+
+
+def test_bad_device_counts_are_refused_in_one_line_before_compiling(tmp_path):
+    """Every case through the command line's `main` (in one process with 4 forced CPU devices):
+    exit status 2, one line on stderr, nothing compiled."""
+    import json
+
+    cases = [
+        [*CLI_TINY_ARGS, *args, f"hydra.run.dir={tmp_path / f'run{i}'}"]
+        for i, (args, _) in enumerate(REFUSALS)
+    ]
+    result = subprocess.run(
+        [sys.executable, str(HERE / "distributed_script.py"), "refusals", json.dumps(cases)],
+        env=forced_env(4),
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    outcomes = [json.loads(line) for line in result.stdout.splitlines() if line.startswith("{")]
+    assert len(outcomes) == len(REFUSALS), result.stdout + result.stderr
+    for (args, message), outcome in zip(REFUSALS, outcomes, strict=True):
+        lines = [line for line in outcome["stderr"].splitlines() if line.strip()]
+        assert outcome["status"] == 2, (args, outcome)
+        assert len(lines) == 1 and lines[0].startswith(message), (args, outcome)
+        assert "compiling" not in outcome["stdout"] + outcome["stderr"], (args, outcome)
 
 
 def test_the_cli_on_2_devices_equals_1_device_to_float_rounding(tmp_path):

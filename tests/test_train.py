@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -259,3 +261,34 @@ def test_the_last_row_evaluates_the_final_mean():
     assert abs(m["eval_return"][crossing] - final) > 1e-3  # the crossing row's mean is older
     assert m["eval_return_std"][last] < 1e-5 and m["nonfinite"][last] == 0
     assert np.isnan(m["fitness_mean"][last])  # no population was played in that row
+
+
+def test_a_seed_past_the_budget_keeps_its_state_without_batching_the_steps_constants():
+    """step_within_budget under a vmap over seeds: the seed below the budget steps, the one past
+    it keeps its state and logs zeros, and what the step closes over (MuJoCo Warp's model, in a
+    `custom_vmap` that refuses batched constants) is not broadcast over the seeds."""
+    from cemrl_jax.core import step_within_budget
+
+    table = jnp.arange(3.0)  # a constant of the step, like a physics model
+
+    @jax.custom_batching.custom_vmap
+    def lookup(x):
+        return x + table
+
+    @lookup.def_vmap
+    def _lookup_rule(axis_size, in_batched, x):
+        return x + table, in_batched[0]
+
+    class State(NamedTuple):
+        x: jax.Array
+        total_steps: jax.Array
+
+    def step(state):
+        return State(lookup(state.x), state.total_steps + 5), {"moved": state.x.sum() + 1.0}
+
+    states = State(jnp.ones((2, 3)), jnp.array([0, 10], jnp.int32))
+    new, metrics, active = jax.jit(jax.vmap(lambda s: step_within_budget(step, s, 10)))(states)
+    np.testing.assert_array_equal(np.asarray(active), [True, False])
+    np.testing.assert_array_equal(np.asarray(new.x), [[1.0, 2.0, 3.0], [1.0, 1.0, 1.0]])
+    np.testing.assert_array_equal(np.asarray(new.total_steps), [5, 10])
+    np.testing.assert_array_equal(np.asarray(metrics["moved"]), [4.0, 0.0])
