@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import tiny_config
 
-from cemrl_jax import guards, make_train, make_trainer
+from cemrl_jax import guards, make_trainer
 from cemrl_jax.config import Config
 from cemrl_jax.envs import make_env, play_worlds, with_warp_worlds
 from cemrl_jax.rollout import physics_overflow, rollout_batch
@@ -81,8 +81,12 @@ def test_a_full_contact_buffer_is_reported_not_silent():
     assert guards.describe(int(mask)) == ["physics_overflow"]
 
 
-def test_cem_td3_trains_with_warp_physics():
-    """Two generations of CEM-TD3 on hopper with Warp, 2 seeds vmapped: finite, no overflow."""
+def test_cem_td3_trains_with_warp_physics_through_the_runner_s_driver():
+    """CEM-TD3 on hopper with Warp, 2 seeds vmapped in the runner's driver (4 generations a
+    call, the budget reached after 3): finite, no overflow, and a seed past the budget frozen
+    (the budget guard is a select under the seed vmap, where Warp refuses a batched model)."""
+    from experiments.driver import RunOptions, make_driver
+
     config = tiny_config(
         env="hopper",
         physics="warp",
@@ -93,16 +97,22 @@ def test_cem_td3_trains_with_warp_physics():
         num_learners=2,
         num_elites=2,
         num_eval_episodes=1,
-        max_generations=2,
     )
     config = with_warp_worlds(config, 2)
     assert config.warp_worlds == 2 * play_worlds(config)
-    _, metrics = jax.jit(jax.vmap(make_train(config)))(jax.random.split(jax.random.key(0), 2))
-    valid = np.asarray(metrics["valid"])
-    assert valid.sum() == 4
-    assert (np.asarray(metrics["nonfinite"])[valid] == 0).all()
-    assert (np.asarray(metrics["env_steps"])[valid] > 0).all()
-    assert np.isfinite(np.asarray(metrics["critic_loss"])[valid]).all()
+    trainer = make_trainer(config)
+    state = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.key(0), 2))
+    driver = make_driver(RunOptions(num_seeds=2, chunk=4), trainer)
+    state, metrics, final, _ = driver(state, jnp.int32(config.total_steps))
+    active = np.asarray(metrics["active"])  # [seeds, chunk]
+    steps = np.asarray(metrics["env_steps"])
+    assert active[:, 0].all() and not active[:, -1].any()
+    last = steps[np.arange(2), active.sum(axis=1) - 1]  # [seeds] after the last real generation
+    assert (last >= config.total_steps).all()
+    np.testing.assert_array_equal(np.asarray(state.total_steps), last)  # then frozen
+    assert np.asarray(final["active"]).all()  # each seed's final evaluation, in this call
+    assert (np.asarray(metrics["nonfinite"])[active] == 0).all()
+    assert np.isfinite(np.asarray(metrics["critic_loss"])[active]).all()
 
 
 def test_physics_is_validated_before_anything_is_built():
