@@ -62,12 +62,19 @@ JOBS.update({  # long ones, each best run alone (--only NAME)
 # when the command runs from the repository root): calling a job again continues its run. The
 # compilation cache lies there too, so a resumed run loads its programs instead of compiling again
 # (the first call's compile_s is a real compile; the JSON sums compile_s over calls).
-_HOPPER_TABLE = ["benchmarks.algorithms", "--env", "hopper", "--seeds", "3", "--total-steps",
-                 "200000", "--max-parallel", "1", "--deadline", "500", "--runs", "runs/algos",
-                 "--resume", "--set", "solver_ls_iterations=10",
-                 f"compile_cache={os.path.abspath('runs/algos/xla')}", "--algos"]
-JOBS.update({f"algos_hopper_{algo}": [*_HOPPER_TABLE, algo]  # TD3 needs two calls
+def _hopper_table(runs: str, *settings: str) -> list[str]:
+    return ["benchmarks.algorithms", "--env", "hopper", "--seeds", "3", "--total-steps", "200000",
+            "--max-parallel", "1", "--deadline", "500", "--runs", runs, "--resume", "--set",
+            "solver_ls_iterations=10", *settings,
+            f"compile_cache={os.path.abspath(os.path.join(runs, 'xla'))}", "--algos"]
+
+
+JOBS.update({f"algos_hopper_{algo}": [*_hopper_table("runs/algos"), algo]  # TD3: two calls
              for algo in ("cem_td3", "td3", "cem_ddpg", "erl", "multi_td3", "cem")})
+# The learning check of `physics=warp`: CEM and CEM-TD3 rows of the hopper table stepped through
+# MuJoCo Warp (the same seeds; their MJX rows are the jobs above), in runs of their own.
+JOBS.update({f"algos_hopper_{algo}_warp": [*_hopper_table("runs/algos_warp", "physics=warp"), algo]
+             for algo in ("cem_td3", "cem")})
 
 
 def make_parser() -> argparse.ArgumentParser:
