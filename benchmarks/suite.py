@@ -54,6 +54,13 @@ JOBS.update({  # long ones, each best run alone (--only NAME)
                                     "1,10", "--generations", "1", "--repeats", "1",
                                     "--no-baseline", "--set", "solver_ls_iterations=10"],
 })
+# MuJoCo Warp on the card: the default against physics=warp in each graph mode and with the
+# learner options, one process, 1 and 10 seeds (rows per variant; floors and phases are MJX's).
+JOBS["throughput_ant_warp"] = [
+    "benchmarks.throughput", "--envs", "ant", "--seeds", "1,10", "--generations", "1",
+    "--repeats", "1", "--no-baseline", "--variants",
+    "default;physics=warp;physics=warp warp_graph_mode=warp_staged;"
+    "physics=warp presample_draws=true flat_optimizer=true"]
 # The hopper table (every algorithm, hopper, 200k counted steps, 3 seeds) in calls that fit the
 # device's 10-minute limit: one job per algorithm, alone on the card (processes sharing one GPU
 # take turns: on 2026-12-14 CEM-TD3 did 62.6k steps in 121 s alone, 98.9k in 410 s beside CEM), so

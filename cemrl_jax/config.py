@@ -18,6 +18,9 @@ from typing import Any
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")  # Brax's physics pipelines
 PHYSICS = ("jax", "warp")  # MJX's implementations: its JAX code, or MuJoCo Warp
+# How MuJoCo Warp replays its kernels (warp.JaxCallableGraphMode): auto = MJX's choice (a CUDA
+# graph captured by Warp on a GPU, plain launches on a CPU); the others need a GPU but none.
+WARP_GRAPH_MODES = ("auto", "none", "warp", "warp_staged", "warp_staged_ex")
 # The appendices' variants (bool fields): an algorithm's spec lists the ones it implements.
 VARIANTS = ("importance_mixing", "action_noise")
 WEIGHTS = ("log", "uniform")
@@ -45,6 +48,9 @@ class Config:
     physics: str = "jax"
     warp_worlds: int = 0  # parallel worlds MuJoCo Warp sizes its buffers for; 0 = one seed's batch
     warp_contacts_per_world: int = 0  # contact slots per world; 0 = MuJoCo Warp's guess (48 on ant)
+    # CUDA graphs of MuJoCo Warp: auto (MJX's: warp on a GPU) | none | warp (replayed while the
+    # buffers keep their addresses) | warp_staged / warp_staged_ex (through fixed staging buffers)
+    warp_graph_mode: str = "auto"
     # --- CEM ----------------------------------------------------------------------------------
     pop_size: int = 10  # individuals sampled per generation
     num_learners: int = 5  # the first num_learners individuals take TD3 gradient steps
@@ -339,5 +345,9 @@ def _check_values(c: Config) -> None:
     )
     _require(c.backend in BACKENDS, f"backend={c.backend!r} is unknown; valid: {BACKENDS}")
     _require(c.physics in PHYSICS, f"physics={c.physics!r} is unknown; valid: {PHYSICS}")
+    _require(
+        c.warp_graph_mode in WARP_GRAPH_MODES,
+        f"warp_graph_mode={c.warp_graph_mode!r} is unknown; valid: {WARP_GRAPH_MODES}",
+    )
     _check_variants(c)
     spec.check(c)

@@ -168,12 +168,14 @@ def make_env(
     physics: str = "jax",
     warp_worlds: int = 1,
     warp_contacts_per_world: int = 0,
+    warp_graph_mode: str = "auto",
 ) -> Env:
     """The raw environment `name` (a toy environment ignores `backend` and the solver).
 
     `solver_iterations` / `solver_ls_iterations` > 0 replace the MJX solver's iteration limits
     (`sys.opt.iterations` / `sys.opt.ls_iterations`); 0 keeps what Brax loads. `physics="warp"`
-    steps it through MuJoCo Warp (see `use_warp`), with room for `warp_worlds` parallel worlds.
+    steps it through MuJoCo Warp (see `use_warp`), with room for `warp_worlds` parallel worlds,
+    its kernels replayed as `warp_graph_mode` says (`cemrl_jax.config.WARP_GRAPH_MODES`).
     """
     check_env(name, backend, physics)
     if name in TOY_ENVS:
@@ -191,7 +193,7 @@ def make_env(
             raise ValueError("solver_iterations/solver_ls_iterations apply to backend=mjx only")
         env.sys = env.sys.tree_replace(options)
     if physics == "warp":
-        use_warp(env, warp_worlds, warp_contacts_per_world)
+        use_warp(env, warp_worlds, warp_contacts_per_world, warp_graph_mode)
     return env
 
 
@@ -218,6 +220,7 @@ def env_from_config(config) -> Env:
         config.physics,
         config.warp_worlds or play_worlds(config),
         config.warp_contacts_per_world,
+        config.warp_graph_mode,
     )
 
 
@@ -270,7 +273,9 @@ class WarpPipeline:
     batch axes of an outer `vmap` (over seeds) that MuJoCo Warp refuses on shared fields.
     """
 
-    def __init__(self, env: Env, worlds: int, contacts_per_world: int = 0):
+    def __init__(
+        self, env: Env, worlds: int, contacts_per_world: int = 0, graph_mode: str = "auto"
+    ):
         from mujoco import mjx
         from mujoco.mjx.third_party.mujoco_warp._src import io as mjwarp_io
         from mujoco.mjx.third_party.mujoco_warp._src import types as mjwarp_types
@@ -279,7 +284,7 @@ class WarpPipeline:
         _copy_options(mj_model, env.sys.opt)
         per_world = contacts_per_world or mjwarp_io._default_nconmax(mj_model)
         self.naconmax = per_world * max(1, worlds)
-        model = mjx.put_model(mj_model, impl="warp")
+        model = mjx.put_model(mj_model, impl="warp", graph_mode=_graph_mode(graph_mode))
         # Print buffer overflows only, not "solver iterations limit reached": Brax's ant runs 1
         # Newton iteration by design. `physics_overflow` reads the buffer bits as a guard.
         warn = int(mjwarp_types.OverflowType.ALL & ~SOLVER_LIMIT_BITS)
@@ -344,11 +349,29 @@ def _quaternion_slices(mj_model) -> tuple[int, ...]:
     return tuple(starts)
 
 
-def use_warp(env: Env, worlds: int, contacts_per_world: int = 0) -> Env:
+def _graph_mode(name: str):
+    """`warp.JaxCallableGraphMode` for a `warp_graph_mode` name; None (MJX's choice) for auto.
+
+    ValueError for a mode that captures CUDA graphs where JAX has no GPU, before anything
+    compiles (Warp would fail inside the first call)."""
+    import jax
+    import warp
+
+    if name == "auto":
+        return None
+    if name != "none" and jax.default_backend() == "cpu":
+        raise ValueError(
+            f"warp_graph_mode={name} captures CUDA graphs, which needs a GPU (JAX runs on "
+            "cpu here); use warp_graph_mode=auto or none"
+        )
+    return getattr(warp.JaxCallableGraphMode, name.upper())
+
+
+def use_warp(env: Env, worlds: int, contacts_per_world: int = 0, graph_mode: str = "auto") -> Env:
     """Makes the Brax MJX environment `env` step through MuJoCo Warp (in place; returns it)."""
     if not warp_available():
         raise ValueError(
             "physics='warp' needs the warp-lang package: pip install 'cemrl-jax[warp]'"
         )
-    env._pipeline = WarpPipeline(env, worlds, contacts_per_world)
+    env._pipeline = WarpPipeline(env, worlds, contacts_per_world, graph_mode)
     return env

@@ -18,6 +18,7 @@ PHYSICS_OPTIONS = {
     "solver_ls_iterations": 0,
     "warp_worlds": 0,
     "warp_contacts_per_world": 0,
+    "warp_graph_mode": "auto",
 }
 
 
@@ -33,8 +34,8 @@ def useless_options(config: Config) -> list[str]:
                     f"Brax physics); leave it at {inert}"
                 )
     elif config.physics != "warp":
-        for name in ("warp_worlds", "warp_contacts_per_world"):
-            if getattr(config, name) != 0:
+        for name in ("warp_worlds", "warp_contacts_per_world", "warp_graph_mode"):
+            if getattr(config, name) != PHYSICS_OPTIONS[name]:
                 problems.append(
                     f"{name}={getattr(config, name)} applies to physics=warp only "
                     f"(physics={config.physics})"

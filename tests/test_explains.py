@@ -32,6 +32,11 @@ REPO = Path(__file__).resolve().parents[1]
         (dict(algo="td3", start_steps=5000, total_steps=1000), "start_steps=5,000 >= total_steps"),
         (dict(solver_iterations=5), "solver_iterations=5 does nothing for env=toy"),
         (dict(backend="generalized"), "backend=generalized does nothing for env=toy"),
+        (dict(warp_graph_mode="none"), "warp_graph_mode=none does nothing for env=toy"),
+        (
+            dict(env="hopper", warp_graph_mode="warp"),
+            "warp_graph_mode=warp applies to physics=warp only (physics=jax)",
+        ),
     ],
 )
 def test_options_that_would_do_nothing_are_refused_before_compiling(tmp_path, overrides, message):

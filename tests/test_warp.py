@@ -115,6 +115,27 @@ def test_cem_td3_trains_with_warp_physics_through_the_runner_s_driver():
     assert np.isfinite(np.asarray(metrics["critic_loss"])[active]).all()
 
 
+def test_the_graph_mode_reaches_warp_and_none_steps_as_mjx_s_choice_on_the_cpu():
+    """`warp_graph_mode` is the mode MuJoCo Warp's calls are built with; on a CPU, `none` plays
+    the same bits as `auto` (MJX's choice there, plain launches), and a mode that captures CUDA
+    graphs is refused when the environment is made, before anything compiles."""
+    import warp
+
+    def hopper(mode):
+        return make_env("hopper", "mjx", physics="warp", warp_worlds=2, warp_graph_mode=mode)
+
+    none = hopper("none")
+    assert none._pipeline.model.opt._impl.graph_mode == warp.JaxCallableGraphMode.NONE
+    if jax.default_backend() == "cpu":
+        with pytest.raises(ValueError, match="warp_graph_mode=warp_staged captures CUDA graphs"):
+            hopper("warp_staged")
+        auto = _play(hopper("auto"), 1, 2, 5)
+        jax.tree.map(np.testing.assert_array_equal, _play(none, 1, 2, 5), auto)
+    else:  # a GPU: the capturing modes are built as named
+        staged = hopper("warp_staged")._pipeline.model.opt._impl.graph_mode
+        assert staged == warp.JaxCallableGraphMode.WARP_STAGED
+
+
 def test_physics_is_validated_before_anything_is_built():
     # Where environments are made (make_trainer), before anything compiles
     with pytest.raises(ValueError, match="physics='warp' steps MuJoCo models on backend=mjx"):
@@ -125,4 +146,6 @@ def test_physics_is_validated_before_anything_is_built():
         Config(env="hopper", physics="bogus")
     with pytest.raises(ValueError, match="warp_worlds=-1 must be >= 0"):
         Config(env="hopper", physics="warp", warp_worlds=-1)
+    with pytest.raises(ValueError, match="warp_graph_mode='cuda' is unknown; valid: .*warp_staged"):
+        Config(env="hopper", physics="warp", warp_graph_mode="cuda")
     assert with_warp_worlds(Config(env="hopper"), 10).warp_worlds == 0  # jax physics: untouched
