@@ -354,7 +354,6 @@ def _graph_mode(name: str):
 
     ValueError for a mode that captures CUDA graphs where JAX has no GPU, before anything
     compiles (Warp would fail inside the first call)."""
-    import jax
     import warp
 
     if name == "auto":

@@ -20,6 +20,7 @@ PHYSICS_OPTIONS = {
     "warp_contacts_per_world": 0,
     "warp_graph_mode": "auto",
 }
+WARP_OPTIONS = tuple(name for name in PHYSICS_OPTIONS if name.startswith("warp_"))
 
 
 def useless_options(config: Config) -> list[str]:
@@ -34,7 +35,7 @@ def useless_options(config: Config) -> list[str]:
                     f"Brax physics); leave it at {inert}"
                 )
     elif config.physics != "warp":
-        for name in ("warp_worlds", "warp_contacts_per_world", "warp_graph_mode"):
+        for name in WARP_OPTIONS:
             if getattr(config, name) != PHYSICS_OPTIONS[name]:
                 problems.append(
                     f"{name}={getattr(config, name)} applies to physics=warp only "
