@@ -3,7 +3,8 @@
 For each environment (Brax's own model and solver settings, `backend=mjx`):
 
 * `step_ms`: one vmapped `env.step` of `batch` worlds inside a `lax.scan`, for `physics=jax`
-  and `physics=warp` (`--batches 11,110`: one seed's play batch and ten seeds');
+  and `physics=warp` in each `--graph-modes` (`--batches 20,200`: one seed's play batch, 10
+  actors and 10 evaluation episodes, and ten seeds');
 * teacher-forced one-step difference: MJX's JAX physics plays `--steps` steps from `--worlds`
   resets with uniform random actions; from every visited state (qpos, qvel and the solver's warm
   start) MuJoCo Warp takes the same step, and its next qpos/qvel are compared with MJX's. The
@@ -15,6 +16,7 @@ For each environment (Brax's own model and solver settings, `backend=mjx`):
   can notice).
 
     python -m benchmarks.physics --envs ant,hopper,halfcheetah,walker2d
+    python -m benchmarks.physics --envs ant --no-fidelity --graph-modes auto,none  # times only
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from benchmarks.common import (
     write_json,
 )
 from benchmarks.floor import env_step_seconds
+from cemrl_jax.config import WARP_GRAPH_MODES
 from cemrl_jax.envs import make_env
 from cemrl_jax.rollout import pipeline_overflow
 
@@ -95,10 +98,28 @@ def _one_step_diff(q, qd, want_q, want_qd):
 
 
 def compare(name: str, worlds: int, steps: int, batches, overrides: dict,
-            converged: bool = False) -> list[dict]:
+            converged: bool = False, fidelity: bool = True,
+            graph_modes: tuple[str, ...] = ("auto",)) -> list[dict]:
     env_jax = make_env(name, "mjx", **overrides)
-    env_warp = make_env(name, "mjx", physics="warp", warp_worlds=max((worlds, *batches)),
-                        **overrides)
+    warp_worlds = max((worlds, *batches))
+    env_warp, *others = [make_env(name, "mjx", physics="warp", warp_worlds=warp_worlds,
+                                  warp_graph_mode=mode, **overrides) for mode in graph_modes]
+    rows = fidelity_rows(name, env_jax, env_warp, worlds, steps, converged) if fidelity else []
+    for batch in batches:
+        row = {"env": name, "batch": batch, "jax_step_ms": 1e3 * env_step_seconds(env_jax, batch)}
+        for mode, env in zip(graph_modes, (env_warp, *others), strict=True):
+            column = "warp_step_ms" if mode == "auto" else f"warp_{mode}_step_ms"
+            row[column] = 1e3 * env_step_seconds(env, batch)
+        fastest = min(v for k, v in row.items() if k.startswith("warp"))
+        rows.append({**row, "speedup": row["jax_step_ms"] / fastest})
+    for row in rows:
+        print(row, flush=True)
+    return rows
+
+
+def fidelity_rows(name: str, env_jax, env_warp, worlds: int, steps: int,
+                  converged: bool) -> list[dict]:
+    """Teacher-forced and free-running differences of `env_warp` against `env_jax` (one row)."""
     keys, actions, (before, after) = _states_and_actions(env_jax, jax.random.key(0), worlds, steps)
     q_warp, qd_warp, overflow = teacher_forced(env_warp, before, actions)
     dq, dqd, dqd_rel = _one_step_diff(q_warp, qd_warp, after[0], after[1])  # [steps, worlds]
@@ -127,18 +148,7 @@ def compare(name: str, worlds: int, steps: int, batches, overrides: dict,
             _, _, rel = _one_step_diff(q, qd, *ref)
             fidelity[f"{label}_vs_converged_qvel_rel_mean"] = float(rel.mean())
             fidelity[f"{label}_vs_converged_qvel_rel_max"] = float(rel.max())
-    rows = [fidelity]
-    for batch in batches:
-        rows.append({
-            "env": name,
-            "batch": batch,
-            "jax_step_ms": 1e3 * env_step_seconds(env_jax, batch),
-            "warp_step_ms": 1e3 * env_step_seconds(env_warp, batch),
-        })
-        rows[-1]["speedup"] = rows[-1]["jax_step_ms"] / rows[-1]["warp_step_ms"]
-    for row in rows:
-        print(row, flush=True)
-    return rows
+    return [fidelity]
 
 
 def make_parser():
@@ -146,19 +156,28 @@ def make_parser():
     parser.add_argument("--envs", default="ant,hopper,halfcheetah,walker2d")
     parser.add_argument("--worlds", type=int, default=8)
     parser.add_argument("--steps", type=int, default=1000)
-    parser.add_argument("--batches", default="11,110", help="step-time batch sizes")
+    parser.add_argument("--batches", default="20,200", help="step-time batch sizes")
     parser.add_argument("--converged", action="store_true",
                         help="also hold both against MJX's solver at 100/100 iterations")
+    parser.add_argument("--no-fidelity", action="store_true",
+                        help="step times only (the state-difference rows compile for minutes)")
+    parser.add_argument("--graph-modes", default="auto",
+                        help="warp_graph_mode values to time, e.g. auto,none,warp_staged (the "
+                             "first one also gives the state-difference rows)")
     return parser
 
 
 def main(argv=None):
     args = make_parser().parse_args(argv)
     batches = tuple(int(b) for b in args.batches.split(",") if b)
+    modes = tuple(m for m in args.graph_modes.split(",") if m)
+    unknown = sorted(set(modes) - set(WARP_GRAPH_MODES))
+    if unknown or not modes:
+        raise SystemExit(f"--graph-modes {args.graph_modes!r}: each of {list(WARP_GRAPH_MODES)}")
     rows = []
     for name in args.envs.split(","):
         rows += compare(name, args.worlds, args.steps, batches, parse_overrides(args.set),
-                        args.converged)
+                        args.converged, not args.no_fidelity, modes)
     print(header())
     print(table([r for r in rows if "worlds" in r],
                 ["env", "worlds", "steps", "qpos_diff_mean", "qpos_diff_max", "qvel_diff_mean",
@@ -168,8 +187,9 @@ def main(argv=None):
                     "warp_vs_converged_qvel_rel_mean", "warp_vs_converged_qvel_rel_max"]
                    if args.converged else [])))
     print()
-    print(table([r for r in rows if "batch" in r],
-                ["env", "batch", "jax_step_ms", "warp_step_ms", "speedup"]))
+    timed = [r for r in rows if "batch" in r]
+    warp_columns = [k for k in (timed[0] if timed else {}) if k.startswith("warp")]
+    print(table(timed, ["env", "batch", "jax_step_ms", *warp_columns, "speedup"]))
     write_json(args.json, {"rows": rows})
     return rows
 

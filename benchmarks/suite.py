@@ -61,6 +61,9 @@ JOBS["throughput_ant_warp"] = [
     "--repeats", "1", "--no-baseline", "--variants",
     "default;physics=warp;physics=warp warp_graph_mode=warp_staged;"
     "physics=warp presample_draws=true flat_optimizer=true"]
+# Warp's physics step alone against MJX's, each graph mode, at one and ten seeds' play batch.
+JOBS["physics_step_ant"] = ["benchmarks.physics", "--envs", "ant", "--no-fidelity",
+                            "--graph-modes", "auto,none"]
 # The hopper table (every algorithm, hopper, 200k counted steps, 3 seeds) in calls that fit the
 # device's 10-minute limit: one job per algorithm, alone on the card (processes sharing one GPU
 # take turns: on 2026-12-14 CEM-TD3 did 62.6k steps in 121 s alone, 98.9k in 410 s beside CEM), so

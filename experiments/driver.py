@@ -190,23 +190,22 @@ def make_driver(options: RunOptions, trainer, mesh=None):
         progress = {"total_steps": state.total_steps, "generation": state.generation}
         return state, metrics, progress
 
-    def evaluate(state):  # one seed
-        row_shapes = jax.eval_shape(trainer.step, state)[1]
-        counters = ("generation", "env_steps")
-        shapes = {**{k: jax.ShapeDtypeStruct((), jnp.int32) for k in counters}, **row_shapes}
-        return core.final_evaluation(trainer, state, shapes)
-
     def drive_all(state, budget):
         before = state.total_steps
         state, metrics, progress = jax.vmap(drive, in_axes=(0, None))(state, budget)
         crossed = (before < budget) & (state.total_steps >= budget)  # [num_seeds]
         if trainer.final_eval is None:
             return state, metrics, {"active": jnp.zeros_like(crossed)[:, None]}, progress
-        batched = jax.vmap(evaluate)
-        shapes = jax.eval_shape(batched, state)
+        # One seed's row has the generation's columns (leaves [num_seeds, chunk, ...] here): its
+        # shapes from the trace above, not from tracing the step or the evaluation once more
+        # (each trace of an MJX rollout costs seconds to tens of seconds).
+        row_shapes = {k: jax.ShapeDtypeStruct(v.shape[2:], v.dtype) for k, v in metrics.items()
+                      if k not in ("final_eval", "active")}
+        batched = jax.vmap(lambda s: core.final_evaluation(trainer, s, row_shapes))
 
-        def skip(state):
-            return state, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes[1])
+        def skip(state):  # what `batched` returns, the row unmeasured (never read: not active)
+            row = {**row_shapes, "final_eval": jax.ShapeDtypeStruct((), jnp.bool_)}
+            return state, {k: jnp.zeros(crossed.shape + s.shape, s.dtype) for k, s in row.items()}
 
         # An unbatched predicate: a real branch, taken only in the call where a seed crossed.
         evaluated, final = jax.lax.cond(crossed.any(), batched, skip, state)

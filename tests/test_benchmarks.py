@@ -287,3 +287,56 @@ def test_bounds_count_the_critic_steps_matmul_work():
     assert matmul_flops * 0.99 <= flops <= 2.0 * matmul_flops, (flops, matmul_flops)
     assert critic["fp32_us"] == pytest.approx(flops / 67e12 * 1e6, rel=1e-2, abs=1e-3)
     assert critic["tf32_us"] < critic["fp32_us"] and critic["kernels"] > 0
+
+
+def test_run_profile_recovers_the_costs_a_run_was_made_of(tmp_path):
+    """Calls timed as a * play + b * actor + c, two seeds vmapped (each call as long as its
+    longest seed) and a final evaluation in the last call: the fit gives back a, b and c, the
+    totals count every call (the warm-up one too), and the card comes from the run's log."""
+    import csv
+
+    import numpy as np
+
+    from benchmarks.run_profile import main
+
+    a, b, c = 1.7e-3, 1.6e-4, 0.09
+    rng = np.random.default_rng(0)
+    rows, wall, play_total, actor_total = [], 0.0, 0, 0
+    for generation in range(1, 31):
+        play = rng.integers(50, 1001, size=2)  # per seed
+        actor = rng.integers(0, 10001, size=2)
+        final_play = 1000 if generation == 30 else 0
+        seconds = a * (play.max() + final_play) + b * actor.max() + c
+        wall += seconds + (5.0 if generation == 1 else 0.0)  # the first call warms up
+        play_total += int(play.max()) + final_play
+        actor_total += int(actor.max())
+        for seed in range(2):
+            rows.append({"seed": seed, "generation": generation, "wall_time": round(wall, 9),
+                         "play_steps": int(play[seed]), "actor_steps": int(actor[seed]),
+                         "final_eval": 0})
+            if final_play:
+                rows.append({**rows[-1], "play_steps": final_play, "actor_steps": 0,
+                             "final_eval": 1})
+    with open(tmp_path / "metrics.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    (tmp_path / "run.log").write_text(
+        "[2026-12-22 00:29:16][INFO] cem_td3 on ant (mjx, obs 27, action 8) | seed 0 | "
+        "1,000,000 steps | NVIDIA H200 | ~0.52 GiB | runs/x\n")
+
+    (row,) = main([str(tmp_path)])
+    assert row["ms_per_play_step"] == pytest.approx(1e3 * a, rel=1e-6)
+    assert row["ms_per_actor_step"] == pytest.approx(1e3 * b, rel=1e-6)
+    assert row["s_per_call"] == pytest.approx(c, rel=1e-6)
+    assert (row["calls"], row["generations"], row["card"]) == (30, 30, "NVIDIA H200")
+    assert (row["play_steps"], row["actor_steps"]) == (play_total, actor_total)
+    assert row["train_s"] == pytest.approx(wall)
+    assert row["rollouts_share"] == pytest.approx(a * play_total / wall, rel=1e-6)
+
+    with open(tmp_path / "metrics.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows[:6])  # three calls
+    with pytest.raises(SystemExit, match="3 calls in the log: too few"):
+        main([str(tmp_path)])

@@ -149,3 +149,35 @@ def test_physics_is_validated_before_anything_is_built():
     with pytest.raises(ValueError, match="warp_graph_mode='cuda' is unknown; valid: .*warp_staged"):
         Config(env="hopper", physics="warp", warp_graph_mode="cuda")
     assert with_warp_worlds(Config(env="hopper"), 10).warp_worlds == 0  # jax physics: untouched
+
+
+def test_physics_benchmark_times_each_graph_mode_against_mjx(monkeypatch, capsys):
+    """`benchmarks.physics --no-fidelity --graph-modes auto,none`: per batch, MJX's step and one
+    column per mode, each timed on an env built with that mode; the speedup is MJX's time over
+    the fastest mode's; a misspelt mode stops it before any env is made."""
+    import warp
+
+    from benchmarks import physics
+
+    none = warp.JaxCallableGraphMode.NONE  # 1 ms; MJX's choice of mode (auto) 4 ms; MJX 6 ms
+    timed = []
+
+    def env_step_seconds(env, batch, steps=200):
+        pipeline = env._pipeline
+        mode = pipeline.model.opt._impl.graph_mode if hasattr(pipeline, "model") else "jax"
+        timed.append((mode, batch))
+        return 6e-3 if mode == "jax" else 1e-3 if mode == none else 4e-3
+
+    monkeypatch.setattr(physics, "env_step_seconds", env_step_seconds)
+    rows = physics.main(["--envs", "hopper", "--no-fidelity", "--batches", "2,3",
+                         "--graph-modes", "auto,none"])
+    auto = next(mode for mode, _ in timed if mode != "jax")
+    assert auto != none  # auto is MJX's choice, not `none`
+    assert timed == [("jax", 2), (auto, 2), (none, 2), ("jax", 3), (auto, 3), (none, 3)]
+    assert [r["batch"] for r in rows] == [2, 3] and "qpos_diff_max" not in rows[0]
+    assert rows[0]["jax_step_ms"] == pytest.approx(6.0)
+    assert rows[0]["warp_none_step_ms"] == pytest.approx(1.0)
+    assert rows[0]["speedup"] == pytest.approx(6.0)  # against the fastest mode, `none`
+    assert "| hopper | 2 | 6 |" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--graph-modes 'auto,cuda'"):
+        physics.main(["--envs", "hopper", "--no-fidelity", "--graph-modes", "auto,cuda"])
