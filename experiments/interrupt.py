@@ -12,6 +12,11 @@ signal numbers CPython writes to `signal.set_wakeup_fd` at the moment they arriv
                  `os._exit(EXIT_ABORTED)` at once. Orbax writes a checkpoint under a temporary
                  name and renames it when complete, so what was complete stays complete; the run
                  directory's lock goes with the process.
+
+The same signal again within `DUPLICATE_S` of the first is the same request, not a second one:
+`timeout` sends its signal to the command and then to the command's whole process group (and
+some job schedulers signal every process of a job), so one stop arrives twice within
+microseconds. A second Ctrl-C meant as one comes later than that, or is simply pressed again.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from collections.abc import Callable
 log = logging.getLogger("experiments")
 
 EXIT_ABORTED = 5  # a second signal: stopped at once, the generation in flight is lost
+DUPLICATE_S = 0.25 # the first signal repeated within this many seconds is the same request
 
 
 def fmt_duration(seconds: float) -> str:
@@ -101,6 +107,7 @@ class StopRequest:
         self._wakeup = None
         self._thread: threading.Thread | None = None
         self._closing = False
+        self._first_at = 0.0  # time.monotonic() of the first signal
 
     def __enter__(self):
         if threading.current_thread() is not threading.main_thread():
@@ -145,12 +152,17 @@ class StopRequest:
     def _handle(self, signum: int) -> None:
         name = signal.Signals(signum).name
         if self.signum is None:
-            self.signum = signum
+            self.signum, self._first_at = signum, time.monotonic()
             log.warning(
                 f"{name}: stopping after the generation in flight and saving a checkpoint; "
                 f"{self.clock.in_flight()}. Send {name} again to stop at once without saving "
                 "the generation in flight"
             )
+            return
+        if signum == self.signum and time.monotonic() - self._first_at < DUPLICATE_S:
+            log.info(f"{name} again at once: the same request (sent to the process and to its "
+                     "process group, as `timeout` does); still stopping after the generation in "
+                     f"flight. Send {name} again to stop at once")
             return
         message = (
             f"{name} again: stopping at once (exit status {EXIT_ABORTED}); the generation in "

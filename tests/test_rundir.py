@@ -220,6 +220,34 @@ def _policy_becomes_a_file(run_dir: Path) -> None:
     (run_dir / "policy").write_text("not a folder")
 
 
+def test_a_signal_sent_twice_at_once_is_one_request_the_generation_in_flight_is_kept(tmp_path):
+    """`timeout` signals the command and then its process group: the process gets SIGTERM twice
+    at once. That is one request: the run stops after the generation in flight,
+    checkpoints it and exits 128 + SIGTERM, rather than dropping it as a second signal would."""
+    config = {**tiny_config(total_steps=100_000).to_dict(), "env": "toy_slow"}
+    script = SLOW_RUN.replace("SLEEP", "1.0").replace("CONFIG", repr(config))
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-c", script, str(run_dir)], cwd=tmp_path,
+                            stderr=subprocess.PIPE, text=True, env=_env())
+    try:
+        wait_for_rows(run_dir, 2, proc)
+        time.sleep(0.3)  # inside a later generation
+        os.kill(proc.pid, signal.SIGTERM)
+        time.sleep(0.02)  # two deliveries (signals sent closer together may merge into one)
+        os.kill(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=TIMEOUT)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "SIGTERM again at once: the same request" in err and "stopping at once" not in err
+    with (run_dir / "metrics.csv").open() as f:
+        logged = max(int(r["generation"]) for r in csv.DictReader(f))
+    ck = Checkpointer(run_dir / "checkpoints")
+    complete = ck.latest()
+    ck.close()
+    assert logged >= 3 and complete == logged  # the generation in flight finished and was saved
+
+
 def test_a_folder_replaced_by_a_file_mid_run_stops_in_one_line_keeping_the_checkpoints(
     tmp_path, monkeypatch, caplog
 ):
