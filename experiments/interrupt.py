@@ -35,7 +35,7 @@ from collections.abc import Callable
 log = logging.getLogger("experiments")
 
 EXIT_ABORTED = 5  # a second signal: stopped at once, the generation in flight is lost
-DUPLICATE_S = 0.25 # the first signal repeated within this many seconds is the same request
+DUPLICATE_S = 0.25  # the first signal repeated within this many seconds is the same request
 
 
 def fmt_duration(seconds: float) -> str:
