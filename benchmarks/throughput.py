@@ -4,6 +4,9 @@ time apart, a per-phase breakdown against the latency floor, and the straightfor
 A timed generation has the shape of a generation deep into a 1M-step run: learning is on and
 `actor_steps = pop_size * episode_length` (every episode runs to the time limit), whatever the
 episodes of the benchmark itself do. The replay buffer is pre-filled with random transitions.
+`run_1M_s` extrapolates that shape; a real run, whose episodes end early on tasks with
+termination (ant, hopper, walker2d), has more generations of fewer counted steps, each playing
+as long as its longest episode: `benchmarks.run_profile` splits a finished run's time.
 
     python -m benchmarks.throughput --envs ant,halfcheetah,hopper --seeds 1,10 --json out/tp.json
 
