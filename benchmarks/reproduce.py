@@ -18,6 +18,11 @@ its `ENV_SETTINGS` (swimmer: `backend=generalized`; hopper, halfcheetah, walker2
     python -m benchmarks.reproduce --stage 3                          # CEM-DDPG, multi-TD3, ERL
     python -m benchmarks.reproduce --stage 4                          # the ablations
     python -m benchmarks.reproduce --report                           # REPRODUCTION.md + figures
+    python -m benchmarks.reproduce --algos cem_td3 --envs ant --seeds 5 --first-seed 5  # a part
+
+A cell whose ten seeds do not fit one machine's hold runs in parts of disjoint seeds
+(`--first-seed`: its run and results are named `<env>-<run>-s<first seed>`); the report merges
+the parts of a cell, which must share their settings and budget.
 
 The ablations of the paper's appendices are runs named `<algo>+<variant>`: `+im` importance
 mixing, `+an` action noise, `+relu` a ReLU actor (`VARIANTS`); stage 4 is CEM-TD3 with each, CEM
@@ -196,13 +201,14 @@ def command(args, env: str, name: str, run_dir: Path) -> list[str]:
     """The runner's command line for one run: fresh, or `resume=` if it holds a checkpoint."""
     algo = split_run(name)[0]
     extra = settings(args, env, name)
-    expected = {"env": env, "algo": algo, "num_seeds": args.seeds,
+    expected = {"env": env, "algo": algo, "seed": args.first_seed, "num_seeds": args.seeds,
                 "total_steps": args.total_steps,
                 **{k: yaml.safe_load(v) for k, _, v in (p.partition("=") for p in extra)}}
     if saved_run(str(run_dir), expected):
         return [sys.executable, "-m", "experiments.run", f"resume={run_dir}"]
     return [sys.executable, "-m", "experiments.run", f"env={env}", f"algo={algo}",
-            f"num_seeds={args.seeds}", f"total_steps={args.total_steps}", "progress=false",
+            f"seed={args.first_seed}", f"num_seeds={args.seeds}",
+            f"total_steps={args.total_steps}", "progress=false",
             "tensorboard=false", f"checkpoint_every={args.checkpoint_every}",
             f"hydra.run.dir={run_dir}", *extra]
 
@@ -248,17 +254,24 @@ def trained_by(run_dir: Path, previous: Path) -> tuple[str | None, str | None]:
     return head_commit(), datetime.date.today().isoformat()
 
 
+def part_name(args, env: str, name: str) -> str:
+    """A run's directory and results name: `<env>-<name>`, `-s<first seed>` after it for a part
+    of a cell that starts at another seed than 0 (`--first-seed`)."""
+    return f"{env}-{name}" + (f"-s{args.first_seed}" if args.first_seed else "")
+
+
 def collect(args, env: str, name: str, run_dir: Path) -> dict:
-    """`--results/<env>-<name>.json`: what the report reads of one run."""
+    """`--results/<part name>.json`: what the report reads of one run."""
     algo, variant = split_run(name)
     scores = final_scores(run_dir)
     values = np.array(list(scores.values()), float)
     summary = summarize(str(run_dir))
     out = Path(args.results)
-    commit, date = trained_by(run_dir, out / f"{env}-{name}.json")
+    part = part_name(args, env, name)
+    commit, date = trained_by(run_dir, out / f"{part}.json")
     # The curves travel with the results: a copy of the run's config and metrics (small), from
     # which the report draws its figures on any machine.
-    copy = out / f"{env}-{name}"
+    copy = out / part
     copy.mkdir(parents=True, exist_ok=True)
     for file in RUN_FILES:
         if (run_dir / file).is_file():
@@ -274,9 +287,9 @@ def collect(args, env: str, name: str, run_dir: Path) -> dict:
         "curves": summary.get("curves", {}), "device": summary.get("device"),
         "compile_s": summary.get("compile_s"), "train_s": summary.get("train_s"),
         "steps": summary.get("steps"), "commit": commit, "date": date,
-        "run_dir": _relative(run_dir),
+        "run_dir": _relative(run_dir), "first_seed": args.first_seed, "parts": [part],
     }
-    (out / f"{env}-{name}.json").write_text(json.dumps(result, indent=1))
+    (out / f"{part}.json").write_text(json.dumps(result, indent=1))
     return result
 
 
@@ -294,7 +307,7 @@ def run_plan(args) -> list[dict]:
     start = time.monotonic()
     results = []
     for name, env in plan(args):
-        run_dir = Path(args.runs).resolve() / f"{env}-{name}"
+        run_dir = Path(args.runs).resolve() / part_name(args, env, name)
         if is_done(run_dir, args.seeds):
             print(f"{env} {name}: done", flush=True)
             results.append(collect(args, env, name, run_dir))
@@ -325,9 +338,56 @@ def run_plan(args) -> list[dict]:
 
 
 def load_results(folder: Path) -> dict[tuple[str, str], dict]:
-    """(env, run name) -> the run's results (a run name is its algorithm, "+variant" if any)."""
-    runs = (json.loads(p.read_text()) for p in sorted(folder.glob("*-*.json")))
-    return {(r["env"], r.get("run") or r["algo"]): r for r in runs}
+    """(env, run name) -> the run's results (a run name is its algorithm, "+variant" if any);
+    the parts of one cell (`--first-seed`: runs of other seeds, the same settings) as one."""
+    cells: dict[tuple[str, str], list[dict]] = {}
+    for path in sorted(folder.glob("*-*.json")):
+        r = json.loads(path.read_text())
+        r.setdefault("parts", [path.stem])
+        cells.setdefault((r["env"], r.get("run") or r["algo"]), []).append(r)
+    for parts in cells.values():
+        parts.sort(key=lambda r: r.get("first_seed", 0))
+    return {key: merge_parts(parts) if len(parts) > 1 else parts[0]
+            for key, parts in cells.items()}
+
+
+def merge_parts(parts: list[dict]) -> dict:
+    """One cell's results from runs of disjoint seeds with the same settings and budget."""
+    first, names = parts[0], [p["parts"][0] for p in parts]
+    for p in parts[1:]:
+        for key in ("set", "total_steps"):
+            if p[key] != first[key]:
+                raise SystemExit(f"reproduce: {names[0]} and {p['parts'][0]} are parts of one cell "
+                                 f"with another {key}: {first[key]} against {p[key]}")
+    scores, curves = {}, {}
+    for p in parts:
+        shared = sorted(set(scores) & set(p["final_scores"]), key=int)
+        if shared:
+            raise SystemExit(f"reproduce: seeds {', '.join(shared)} are in more than one of "
+                             f"{', '.join(names)}")
+        scores.update(p["final_scores"])
+        curves.update(p["curves"])
+    values = np.array(list(scores.values()), float)
+
+    def joined(key):
+        return ", ".join(dict.fromkeys(str(p[key]) for p in parts if p.get(key))) or None
+
+    def total(key):
+        found = [p[key] for p in parts if p.get(key) is not None]
+        return float(sum(found)) if found else None
+
+    return {
+        **first, "seeds": len(scores), "done": all(p["done"] for p in parts),
+        "final_scores": dict(sorted(scores.items(), key=lambda kv: int(kv[0]))),
+        "mean": float(values.mean()), "std": float(values.std()),
+        "median": float(np.median(values)), "curves": curves,
+        "device": joined("device"), "commit": joined("commit"),
+        "date": min(p["date"] for p in parts if p.get("date")),
+        "compile_s": total("compile_s"), "train_s": total("train_s"),
+        "steps": (sum(p["steps"] * p["seeds"] for p in parts) / sum(p["seeds"] for p in parts)
+                  if all(p.get("steps") is not None for p in parts) else None),  # mean over seeds
+        "run_dir": joined("run_dir"), "parts": names,
+    }
 
 
 def _ours(r: dict | None) -> str:
@@ -343,6 +403,8 @@ def card(device: str | None) -> str:
     """A short name of the device a run ran on: "H100 80GB HBM3", "CPU", "?"."""
     if not device:
         return "?"
+    if ", " in device:  # the cards of a cell's parts
+        return ", ".join(dict.fromkeys(card(d) for d in device.split(", ")))
     return "CPU" if device.lower().startswith("cpu") else device.removeprefix("NVIDIA ")
 
 
@@ -356,7 +418,9 @@ def runs_table(results: dict) -> list[str]:
             "counted steps | commit | date |", "|" + " --- |" * 10]
     for (env, algo), r in sorted(results.items()):
         steps = "—" if r.get("steps") is None else f"{r['steps']:,.0f}"
-        rows.append(f"| {env} | {NAMES.get(algo, algo)} | {r['seeds']} | {card(r.get('device'))} "
+        parts = len(r.get("parts") or ())
+        seeds = f"{r['seeds']} ({parts} runs)" if parts > 1 else str(r["seeds"])
+        rows.append(f"| {env} | {NAMES.get(algo, algo)} | {seeds} | {card(r.get('device'))} "
                     f"| {' '.join(r.get('set') or []) or '—'} | {_seconds(r.get('compile_s'))} | "
                     f"{_seconds(r.get('train_s'))} | {steps} | {r.get('commit') or '—'} | "
                     f"{r.get('date') or '—'} |")
@@ -506,12 +570,14 @@ def report(results: dict, figures: list[str], ablation_figures: dict | None = No
 def curve_dirs(folder: Path, results: dict) -> list[str]:
     """Per run, the results folder's copy of its config and metrics (else its run directory)."""
     dirs = []
-    for (env, name), r in sorted(results.items()):
-        copy = folder / f"{env}-{name}"
-        if all((copy / name).is_file() for name in RUN_FILES):
-            dirs.append(str(copy))
-        elif Path(r["run_dir"]).exists():
-            dirs.append(r["run_dir"])
+    for _, r in sorted(results.items()):
+        run_dirs = r["run_dir"].split(", ")
+        for i, part in enumerate(r["parts"]):
+            copy = folder / part
+            if all((copy / file).is_file() for file in RUN_FILES):
+                dirs.append(str(copy))
+            elif i < len(run_dirs) and Path(run_dirs[i]).exists():
+                dirs.append(run_dirs[i])
     return dirs
 
 
@@ -556,6 +622,10 @@ def make_parser() -> argparse.ArgumentParser:
                              "+relu)")
     parser.add_argument("--envs", default=",".join(ENVS))
     parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="the seeds are first-seed .. first-seed + seeds - 1: a part of a "
+                             "cell, run where the whole does not fit one machine's hold; the "
+                             "report merges a cell's parts (disjoint seeds, the same settings)")
     parser.add_argument("--total-steps", type=int, default=1_000_000)
     parser.add_argument("--set", nargs="*", default=[], help="more key=value for every run")
     parser.add_argument("--checkpoint-every", type=int, default=10)

@@ -47,8 +47,22 @@ def test_a_plan_runs_collects_and_then_skips_what_is_done(tmp_path, capsys):
     ablation = json.loads((tmp_path / "results" / "toy_terminating-cem+im.json").read_text())
     assert ablation["algo"] == "cem" and ablation["variant"] == "im" and ablation["done"]
 
+    # A part of the cell, seed 2 in a run of its own (where ten seeds do not fit one hold).
+    part_args = [*args[:5], "1", *args[6:], "--first-seed", "2"]
+    reproduce.main(part_args)
+    part = json.loads((tmp_path / "results" / "toy_terminating-cem-s2.json").read_text())
+    assert list(part["final_scores"]) == ["2"] and part["done"] and part["first_seed"] == 2
+    part_rows = list(csv.DictReader(open(tmp_path / "runs" / "toy_terminating-cem-s2" /
+                                         "metrics.csv")))
+    assert {r["seed"] for r in part_rows} == {"2"}
+    merged = reproduce.load_results(tmp_path / "results")[("toy_terminating", "cem")]
+    three = {**finals, "2": part["final_scores"]["2"]}
+    assert merged["final_scores"] == three and merged["seeds"] == 3 and merged["done"]
+    assert merged["mean"] == pytest.approx(np.mean(list(three.values())))
+    assert merged["parts"] == ["toy_terminating-cem", "toy_terminating-cem-s2"]
+
     # The results folder carries the curves: with the run directories gone, the report still
-    # draws the figure from its copy of config.yaml and metrics.csv.
+    # draws the figure from its copies of config.yaml and metrics.csv (both parts').
     copy = tmp_path / "results" / "toy_terminating-cem"
     assert (copy / "metrics.csv").read_bytes() == (
         tmp_path / "runs" / "toy_terminating-cem" / "metrics.csv").read_bytes()
@@ -59,7 +73,33 @@ def test_a_plan_runs_collects_and_then_skips_what_is_done(tmp_path, capsys):
     assert "(results/figures/toy_terminating.png)" in text
     assert (tmp_path / "results" / "figures" / "toy_terminating.png").stat().st_size > 1000
     row = next(line for line in text.splitlines() if line.startswith("| toy_terminating | CEM |"))
-    assert "| 2 | CPU |" in row and "episode_length=" in row
+    assert "| 3 (2 runs) | CPU |" in row and "episode_length=" in row
+    assert reproduce.curve_dirs(tmp_path / "results", {("toy_terminating", "cem"): merged}) == [
+        str(tmp_path / "results" / "toy_terminating-cem"),
+        str(tmp_path / "results" / "toy_terminating-cem-s2")]
+
+
+def test_the_parts_of_a_cell_merge_only_with_disjoint_seeds_and_the_same_settings():
+    def part(name, scores, settings=("solver_ls_iterations=10",), steps=1000.0):
+        return {"env": "hopper", "algo": "cem", "run": "cem", "parts": [name], "set":
+                list(settings), "total_steps": 1_000_000, "final_scores": scores,
+                "curves": {s: [[0.0, v]] for s, v in scores.items()}, "done": True,
+                "device": "NVIDIA H200", "commit": "abc", "date": "2026-12-22",
+                "compile_s": 10.0, "train_s": 100.0, "steps": steps, "seeds": len(scores),
+                "run_dir": f"runs/{name}"}
+
+    a, b = part("hopper-cem", {"0": 1.0, "1": 3.0}), part("hopper-cem-s2", {"2": 8.0}, steps=4000.0)
+    merged = reproduce.merge_parts([a, b])
+    assert merged["final_scores"] == {"0": 1.0, "1": 3.0, "2": 8.0} and merged["seeds"] == 3
+    assert (merged["mean"], merged["median"]) == (4.0, 3.0)
+    assert merged["std"] == pytest.approx(np.std([1.0, 3.0, 8.0]))
+    assert (merged["train_s"], merged["compile_s"], merged["steps"]) == (200.0, 20.0, 2000.0)
+    assert merged["device"] == "NVIDIA H200" and merged["run_dir"] == (
+        "runs/hopper-cem, runs/hopper-cem-s2")
+    with pytest.raises(SystemExit, match="seeds 1 are in more than one of"):
+        reproduce.merge_parts([a, part("hopper-cem-s1", {"1": 2.0})])
+    with pytest.raises(SystemExit, match="with another set"):
+        reproduce.merge_parts([a, part("hopper-cem-s2", {"2": 2.0}, settings=())])
 
 
 def test_a_result_names_the_commits_that_trained_it_not_the_one_that_collected_it(tmp_path):
