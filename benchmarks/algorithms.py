@@ -43,6 +43,12 @@ from benchmarks.common import benchmark_parser
 ALGOS = ("cem_td3", "cem_ddpg", "cem", "td3", "multi_td3", "erl")
 
 
+def logged_device(log_text: str) -> str | None:
+    """The card a run's log names (the runner's first line: `... steps | <card> | ~0.52 GiB`)."""
+    found = re.search(r" steps \| ([^|]+) \| ~", log_text)
+    return found.group(1).strip() if found else None
+
+
 def summarize(run_dir: str) -> dict:
     """Final per-seed numbers from a run directory's metrics.csv and run.log."""
     out = {}
@@ -51,8 +57,8 @@ def summarize(run_dir: str) -> dict:
         text = open(log).read()
         if compiles := re.findall(r"compiled in ([\d.]+) s", text):  # one per call (resumes)
             out["compile_s"] = sum(map(float, compiles))
-        if m := re.search(r" steps \| ([^|]+) \| ~", text):  # the runner's first line: the card
-            out["device"] = m.group(1).strip()
+        if device := logged_device(text):
+            out["device"] = device
     path = os.path.join(run_dir, "metrics.csv")
     if not os.path.exists(path):
         return out

@@ -299,6 +299,10 @@ def plan(args) -> list[tuple[str, str]]:
     names = args.algos.split(",") if args.algos else [a for s in args.stage for a in STAGES[s]]
     for name in names:
         split_run(name)
+    for key in ("seed", "num_seeds", "total_steps"):
+        if any(p.partition("=")[0] == key for p in args.set):
+            flag = {"seed": "--first-seed", "num_seeds": "--seeds"}.get(key, "--total-steps")
+            raise SystemExit(f"reproduce: --set {key}=... : give it as {flag} (it names the run)")
     return [(name, env) for name in names for env in args.envs.split(",")
             if env in RUN_ENVS.get(name, (env,))]
 
@@ -369,32 +373,42 @@ def merge_parts(parts: list[dict]) -> dict:
         curves.update(p["curves"])
     values = np.array(list(scores.values()), float)
 
-    def joined(key):
-        return ", ".join(dict.fromkeys(str(p[key]) for p in parts if p.get(key))) or None
+    def joined(key):  # each part's value once, in order ("a, b" values split into their items)
+        items = (item for p in parts if p.get(key) for item in str(p[key]).split(", "))
+        return ", ".join(dict.fromkeys(items)) or None
 
     def total(key):
         found = [p[key] for p in parts if p.get(key) is not None]
         return float(sum(found)) if found else None
 
+    counted = [p for p in parts if p.get("steps") is not None and p.get("seeds")]
     return {
         **first, "seeds": len(scores), "done": all(p["done"] for p in parts),
         "final_scores": dict(sorted(scores.items(), key=lambda kv: int(kv[0]))),
-        "mean": float(values.mean()), "std": float(values.std()),
-        "median": float(np.median(values)), "curves": curves,
+        "mean": float(values.mean()) if len(values) else None,
+        "std": float(values.std()) if len(values) else None,
+        "median": float(np.median(values)) if len(values) else None, "curves": curves,
         "device": joined("device"), "commit": joined("commit"),
-        "date": min(p["date"] for p in parts if p.get("date")),
+        "date": min((p["date"] for p in parts if p.get("date")), default=None),
         "compile_s": total("compile_s"), "train_s": total("train_s"),
-        "steps": (sum(p["steps"] * p["seeds"] for p in parts) / sum(p["seeds"] for p in parts)
-                  if all(p.get("steps") is not None for p in parts) else None),  # mean over seeds
-        "run_dir": joined("run_dir"), "parts": names,
+        "steps": (sum(p["steps"] * p["seeds"] for p in counted) / sum(p["seeds"] for p in counted)
+                  if counted else None),  # the mean over the seeds that logged a row
+        "run_dir": ", ".join(run_dirs(p)[0] for p in parts),
+        "run_dirs": [run_dirs(p)[0] for p in parts], "parts": names,
     }
+
+
+def run_dirs(result: dict) -> list[str]:
+    """The run directories of a result, one per part (a merged cell's, or a run's own)."""
+    return result.get("run_dirs") or [result.get("run_dir", "")]
 
 
 def _ours(r: dict | None) -> str:
     if r is None or r.get("mean") is None:
         return "pending"
     spread = r["std"] / abs(r["mean"]) if r["mean"] else float("nan")
-    done = "" if r["done"] else f", stopped at {r['steps']:,.0f} steps"
+    done = "" if r["done"] else (", stopped" if r.get("steps") is None
+                                 else f", stopped at {r['steps']:,.0f} steps")
     return (f"{r['mean']:.0f} ± {r['std']:.0f} ({spread:.1%}), median {r['median']:.0f} "
             f"[{r['seeds']} seeds, {card(r.get('device'))}{done}]")
 
@@ -571,13 +585,12 @@ def curve_dirs(folder: Path, results: dict) -> list[str]:
     """Per run, the results folder's copy of its config and metrics (else its run directory)."""
     dirs = []
     for _, r in sorted(results.items()):
-        run_dirs = r["run_dir"].split(", ")
-        for i, part in enumerate(r["parts"]):
+        for part, run_dir in zip(r["parts"], run_dirs(r), strict=False):
             copy = folder / part
             if all((copy / file).is_file() for file in RUN_FILES):
                 dirs.append(str(copy))
-            elif i < len(run_dirs) and Path(run_dirs[i]).exists():
-                dirs.append(run_dirs[i])
+            elif run_dir and Path(run_dir).exists():
+                dirs.append(run_dir)
     return dirs
 
 

@@ -91,6 +91,20 @@ class GenerationClock:
         )
 
 
+def _drain(reader: socket.socket) -> bytes:
+    """What else the socket holds right now, without waiting."""
+    reader.setblocking(False)
+    data = b""
+    try:
+        while more := reader.recv(64):
+            data += more
+    except BlockingIOError:
+        pass
+    finally:
+        reader.setblocking(True)
+    return data
+
+
 class StopRequest:
     """Signal handling for the training loop (see the module's docstring).
 
@@ -143,23 +157,25 @@ class StopRequest:
         reader = self._wakeup[0]
         while True:
             data = reader.recv(64)
+            received = time.monotonic()  # before any logging: the duplicate window starts here
+            data += _drain(reader)  # a duplicate sent microseconds later is usually there now
             if self._closing or not data:
                 return
             for signum in data:
                 if signum in self._previous:
-                    self._handle(signum)
+                    self._handle(signum, received)
 
-    def _handle(self, signum: int) -> None:
+    def _handle(self, signum: int, received: float) -> None:
         name = signal.Signals(signum).name
         if self.signum is None:
-            self.signum, self._first_at = signum, time.monotonic()
+            self.signum, self._first_at = signum, received
             log.warning(
                 f"{name}: stopping after the generation in flight and saving a checkpoint; "
                 f"{self.clock.in_flight()}. Send {name} again to stop at once without saving "
                 "the generation in flight"
             )
             return
-        if signum == self.signum and time.monotonic() - self._first_at < DUPLICATE_S:
+        if signum == self.signum and received - self._first_at < DUPLICATE_S:
             log.info(f"{name} again at once: the same request (sent to the process and to its "
                      "process group, as `timeout` does); still stopping after the generation in "
                      f"flight. Send {name} again to stop at once")

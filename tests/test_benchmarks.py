@@ -292,7 +292,8 @@ def test_bounds_count_the_critic_steps_matmul_work():
 def test_run_profile_recovers_the_costs_a_run_was_made_of(tmp_path):
     """Calls timed as a * play + b * actor + c, two seeds vmapped (each call as long as its
     longest seed) and a final evaluation in the last call: the fit gives back a, b and c, the
-    totals count every call (the warm-up one too), and the card comes from the run's log."""
+    totals count every call; the first call of each launch (the run's log names a resume after
+    generation 12) and a recompile's outlier are left out of the fit; the card is the log's."""
     import csv
 
     import numpy as np
@@ -307,7 +308,8 @@ def test_run_profile_recovers_the_costs_a_run_was_made_of(tmp_path):
         actor = rng.integers(0, 10001, size=2)
         final_play = 1000 if generation == 30 else 0
         seconds = a * (play.max() + final_play) + b * actor.max() + c
-        wall += seconds + (5.0 if generation == 1 else 0.0)  # the first call warms up
+        # the first call of each launch warms up; generation 20's call recompiled
+        wall += seconds + {1: 5.0, 13: 5.0, 20: 60.0}.get(generation, 0.0)  # 5 s: < 4x median
         play_total += int(play.max()) + final_play
         actor_total += int(actor.max())
         for seed in range(2):
@@ -323,20 +325,39 @@ def test_run_profile_recovers_the_costs_a_run_was_made_of(tmp_path):
         writer.writerows(rows)
     (tmp_path / "run.log").write_text(
         "[2026-12-22 00:29:16][INFO] cem_td3 on ant (mjx, obs 27, action 8) | seed 0 | "
-        "1,000,000 steps | NVIDIA H200 | ~0.52 GiB | runs/x\n")
+        "1,000,000 steps | NVIDIA H200 | ~0.52 GiB | runs/x\n"
+        "[2026-12-22 00:39:01][INFO] resuming runs/x at generation 12 (725,827 steps)\n")
 
     (row,) = main([str(tmp_path)])
     assert row["ms_per_play_step"] == pytest.approx(1e3 * a, rel=1e-6)
     assert row["ms_per_actor_step"] == pytest.approx(1e3 * b, rel=1e-6)
     assert row["s_per_call"] == pytest.approx(c, rel=1e-6)
     assert (row["calls"], row["generations"], row["card"]) == (30, 30, "NVIDIA H200")
+    assert row["fitted_calls"] == 27
     assert (row["play_steps"], row["actor_steps"]) == (play_total, actor_total)
     assert row["train_s"] == pytest.approx(wall)
     assert row["rollouts_share"] == pytest.approx(a * play_total / wall, rel=1e-6)
 
+    # CEM: no gradient steps, no actor_steps column; the fit is a * play + c.
+    cem, wall = [], 0.0
+    for generation in range(1, 31):
+        play = 100 + 37 * (generation % 7)
+        wall += a * play + c
+        cem.append({"seed": 0, "generation": generation, "wall_time": round(wall, 9),
+                    "play_steps": play, "final_eval": 0})
+    with open(tmp_path / "metrics.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(cem[0]))
+        writer.writeheader()
+        writer.writerows(cem)
+    (tmp_path / "run.log").unlink()
+    (cem_row,) = main([str(tmp_path)])
+    assert cem_row["ms_per_play_step"] == pytest.approx(1e3 * a, rel=1e-6)
+    assert cem_row["s_per_call"] == pytest.approx(c, rel=1e-6)
+    assert cem_row["ms_per_actor_step"] == 0.0 and cem_row["card"] == "unknown"
+
     with open(tmp_path / "metrics.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
-        writer.writerows(rows[:6])  # three calls
-    with pytest.raises(SystemExit, match="3 calls in the log: too few"):
+        writer.writerows(rows[:6])  # three calls, the first one left out of the fit
+    with pytest.raises(SystemExit, match="2 calls to fit in the log: too few to fit 3 costs"):
         main([str(tmp_path)])

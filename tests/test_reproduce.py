@@ -96,6 +96,17 @@ def test_the_parts_of_a_cell_merge_only_with_disjoint_seeds_and_the_same_setting
     assert (merged["train_s"], merged["compile_s"], merged["steps"]) == (200.0, 20.0, 2000.0)
     assert merged["device"] == "NVIDIA H200" and merged["run_dir"] == (
         "runs/hopper-cem, runs/hopper-cem-s2")
+    assert merged["run_dirs"] == ["runs/hopper-cem", "runs/hopper-cem-s2"]
+    # A part stopped before it logged a row: the cell is not done, its numbers the others'.
+    empty = {**part("hopper-cem-s3", {}), "done": False, "steps": None, "date": None}
+    cell = reproduce.merge_parts([a, empty])
+    assert (cell["seeds"], cell["done"], cell["mean"], cell["steps"]) == (2, False, 2.0, 1000.0)
+    assert "stopped at 1,000 steps" in reproduce._ours(cell)
+    nothing = reproduce.merge_parts([{**empty, "parts": ["x"]}, empty])
+    assert nothing["mean"] is None and nothing["date"] is None
+    assert reproduce._ours(nothing) == "pending"
+    with pytest.raises(SystemExit, match="--set seed=... : give it as --first-seed"):
+        reproduce.main(["--algos", "cem", "--envs", "hopper", "--set", "seed=3"])
     with pytest.raises(SystemExit, match="seeds 1 are in more than one of"):
         reproduce.merge_parts([a, part("hopper-cem-s1", {"1": 2.0})])
     with pytest.raises(SystemExit, match="with another set"):
