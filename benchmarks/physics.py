@@ -4,7 +4,8 @@ For each environment (Brax's own model and solver settings, `backend=mjx`):
 
 * `step_ms`: one vmapped `env.step` of `batch` worlds inside a `lax.scan`, for `physics=jax`
   and `physics=warp` in each `--graph-modes` (`--batches 20,200`: one seed's play batch, 10
-  actors and 10 evaluation episodes, and ten seeds');
+  actors and 10 evaluation episodes, and ten seeds'); `speedup` is MJX's step over the fastest
+  mode's;
 * teacher-forced one-step difference: MJX's JAX physics plays `--steps` steps from `--worlds`
   resets with uniform random actions; from every visited state (qpos, qvel and the solver's warm
   start) MuJoCo Warp takes the same step, and its next qpos/qvel are compared with MJX's. The
@@ -170,7 +171,7 @@ def make_parser():
 def main(argv=None):
     args = make_parser().parse_args(argv)
     batches = tuple(int(b) for b in args.batches.split(",") if b)
-    modes = tuple(m for m in args.graph_modes.split(",") if m)
+    modes = tuple(dict.fromkeys(m for m in args.graph_modes.split(",") if m))  # each once
     unknown = sorted(set(modes) - set(WARP_GRAPH_MODES))
     if unknown or not modes:
         raise SystemExit(f"--graph-modes {args.graph_modes!r}: each of {list(WARP_GRAPH_MODES)}")
@@ -179,14 +180,15 @@ def main(argv=None):
         rows += compare(name, args.worlds, args.steps, batches, parse_overrides(args.set),
                         args.converged, not args.no_fidelity, modes)
     print(header())
-    print(table([r for r in rows if "worlds" in r],
-                ["env", "worlds", "steps", "qpos_diff_mean", "qpos_diff_max", "qvel_diff_mean",
-                 "qvel_rel_diff_max", "free_apart_step", "return_diff_mean", "return_jax_mean",
-                 "overflow"]
-                + (["jax_vs_converged_qvel_rel_mean", "jax_vs_converged_qvel_rel_max",
-                    "warp_vs_converged_qvel_rel_mean", "warp_vs_converged_qvel_rel_max"]
-                   if args.converged else [])))
-    print()
+    if not args.no_fidelity:
+        print(table([r for r in rows if "worlds" in r],
+                    ["env", "worlds", "steps", "qpos_diff_mean", "qpos_diff_max",
+                     "qvel_diff_mean", "qvel_rel_diff_max", "free_apart_step", "return_diff_mean",
+                     "return_jax_mean", "overflow"]
+                    + (["jax_vs_converged_qvel_rel_mean", "jax_vs_converged_qvel_rel_max",
+                        "warp_vs_converged_qvel_rel_mean", "warp_vs_converged_qvel_rel_max"]
+                       if args.converged else [])))
+        print()
     timed = [r for r in rows if "batch" in r]
     warp_columns = [k for k in (timed[0] if timed else {}) if k.startswith("warp")]
     print(table(timed, ["env", "batch", "jax_step_ms", *warp_columns, "speedup"]))
