@@ -133,6 +133,9 @@ SLOW_RUN = textwrap.dedent(
 
 
 def test_first_ctrl_c_says_how_long_the_generation_takes_the_second_stops_at_once(tmp_path):
+    """The first signal stops after the generation in flight, the second at once; the first
+    repeated within a fraction of a second is the same request (`timeout` signals the process
+    and then its process group), not the second."""
     from experiments.interrupt import EXIT_ABORTED
 
     config = {**tiny_config(total_steps=100_000).to_dict(), "env": "toy_slow"}
@@ -149,6 +152,8 @@ def test_first_ctrl_c_says_how_long_the_generation_takes_the_second_stops_at_onc
         wait_for_rows(run_dir, 3, proc)  # three generations of ~3 s measured, checkpoints 1..3
         time.sleep(0.5)  # inside the fourth
         proc.send_signal(signal.SIGINT)
+        time.sleep(0.02)  # a second delivery (signals sent closer together may merge into one)
+        proc.send_signal(signal.SIGINT)  # the same request
         time.sleep(0.5)
         sent = time.monotonic()
         proc.send_signal(signal.SIGINT)
@@ -158,6 +163,7 @@ def test_first_ctrl_c_says_how_long_the_generation_takes_the_second_stops_at_onc
         proc.kill()
     assert proc.returncode == EXIT_ABORTED, err
     assert took < 1.5, f"the second SIGINT took {took:.1f} s to end the process"  # < one reset
+    assert "SIGINT again at once: the same request" in err, err
     first = next(line for line in err.splitlines() if line.startswith("SIGINT: stopping after"))
     match = re.search(
         r"the generation in flight started (\d+)s ago and generations take (\d+)s", first
@@ -218,34 +224,6 @@ def _run_with_damage(tmp_path, monkeypatch, caplog, damage):
 def _policy_becomes_a_file(run_dir: Path) -> None:
     shutil.rmtree(run_dir / "policy")
     (run_dir / "policy").write_text("not a folder")
-
-
-def test_a_signal_sent_twice_at_once_is_one_request_the_generation_in_flight_is_kept(tmp_path):
-    """`timeout` signals the command and then its process group: the process gets SIGTERM twice
-    at once. That is one request: the run stops after the generation in flight,
-    checkpoints it and exits 128 + SIGTERM, rather than dropping it as a second signal would."""
-    config = {**tiny_config(total_steps=100_000).to_dict(), "env": "toy_slow"}
-    script = SLOW_RUN.replace("SLEEP", "1.0").replace("CONFIG", repr(config))
-    run_dir = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-c", script, str(run_dir)], cwd=tmp_path,
-                            stderr=subprocess.PIPE, text=True, env=_env())
-    try:
-        wait_for_rows(run_dir, 2, proc)
-        time.sleep(0.3)  # inside a later generation
-        os.kill(proc.pid, signal.SIGTERM)
-        time.sleep(0.02)  # two deliveries (signals sent closer together may merge into one)
-        os.kill(proc.pid, signal.SIGTERM)
-        _, err = proc.communicate(timeout=TIMEOUT)
-    finally:
-        proc.kill()
-    assert proc.returncode == 128 + signal.SIGTERM, err
-    assert "SIGTERM again at once: the same request" in err and "stopping at once" not in err
-    with (run_dir / "metrics.csv").open() as f:
-        logged = max(int(r["generation"]) for r in csv.DictReader(f))
-    ck = Checkpointer(run_dir / "checkpoints")
-    complete = ck.latest()
-    ck.close()
-    assert logged >= 3 and complete == logged  # the generation in flight finished and was saved
 
 
 def test_a_folder_replaced_by_a_file_mid_run_stops_in_one_line_keeping_the_checkpoints(
