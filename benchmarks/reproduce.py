@@ -45,6 +45,7 @@ import datetime
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -328,7 +329,10 @@ def run_plan(args) -> list[dict]:
         with open(run_dir / "stdout.txt", "a") as out:
             proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env_vars)
             stopped = _wait(proc, start + args.deadline)
-        if not stopped and proc.returncode != 0:
+        signalled = proc.returncode in (128 + signal.SIGTERM, 128 + signal.SIGINT)
+        if not stopped and signalled:  # stopped from outside: it saved, the next call resumes
+            print(f"{env} {name}: stopped by a signal (exit {proc.returncode})", flush=True)
+        elif not stopped and proc.returncode != 0:
             print(f"{env} {name} failed (exit {proc.returncode}):\n"
                   f"{_tail(str(run_dir / 'stdout.txt'))}", flush=True)
         result = collect(args, env, name, run_dir)

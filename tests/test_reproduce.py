@@ -242,3 +242,30 @@ def test_ablation_figures_draw_only_where_an_ablation_ran():
         ("hopper", "cem_td3"), ("hopper", "cem"), ("hopper", "cem+im")}
     assert set(reproduce.figure_runs(results, "action_noise_relu")) == {
         ("swimmer", "cem+relu"), ("swimmer", "cem")}
+
+
+def test_a_run_stopped_by_a_signal_is_reported_as_stopped_not_failed(tmp_path, monkeypatch, capsys):
+    """A runner that exits 128 + SIGTERM saved a checkpoint (the next call resumes it): the plan
+    says so, where any other non-zero exit is a failure with the run's last lines."""
+    import signal
+
+    class Exited:
+        def __init__(self, code):
+            self.returncode = code
+
+        def wait(self, timeout=None):
+            return self.returncode
+
+    codes, real_popen = iter([128 + signal.SIGTERM, 3]), reproduce.subprocess.Popen
+
+    def popen(cmd, *args, **kwargs):  # the runner exits at once with the next code; git runs
+        return Exited(next(codes)) if "experiments.run" in cmd else real_popen(cmd, *args, **kwargs)
+
+    monkeypatch.setattr(reproduce.subprocess, "Popen", popen)
+    args = ["--envs", "toy_terminating", "--algos", "cem", "--seeds", "1", "--runs",
+            str(tmp_path / "runs"), "--results", str(tmp_path / "results")]
+    reproduce.main(args)
+    out = capsys.readouterr().out
+    assert "toy_terminating cem: stopped by a signal (exit 143)" in out and "failed" not in out
+    reproduce.main(args)
+    assert "toy_terminating cem failed (exit 3)" in capsys.readouterr().out
