@@ -1,4 +1,5 @@
-"""What the runner says while XLA compiles (minutes for a Brax task on a CPU).
+"""What the runner says while XLA compiles (minutes for a Brax task on a CPU), and what it
+compiles while it trains.
 
 `compile_notice(what, cache_dir)` logs "compiling ..." at once, then the elapsed time every
 `every_s` seconds from a background thread, and counts JAX's persistent-cache events while it
@@ -6,10 +7,14 @@ lasts: `.cache` is then " (from the compile cache)" if every compilation was ser
 " (partly from the compile cache)" if some were, else "". The first message says whether the cache
 has entries at all (a directory listing); whether one matches this program JAX only knows once it
 has hashed the program, which is what the event count reports afterwards.
+
+`compile_beside(what, lower)` compiles a program that is needed later (the final evaluation's)
+in a background thread while the run goes on.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import logging
 import os
@@ -72,3 +77,23 @@ def compile_notice(what: str, cache_dir: str | None, every_s: float = 30.0):
             notice.cache = " (from the compile cache)"
         elif hits:
             notice.cache = " (partly from the compile cache)"
+
+
+def compile_beside(what: str, lower) -> concurrent.futures.Future:
+    """`lower().compile()` in a background thread, so that a program needed later (the final
+    evaluation's) compiles while the run trains; the future holds the compiled program. A daemon
+    thread: a run stopped before it is needed does not wait for it."""
+    future: concurrent.futures.Future = concurrent.futures.Future()
+
+    def work() -> None:
+        start = time.monotonic()
+        try:
+            compiled = lower().compile()
+        except BaseException as e:  # re-raised where the program is needed
+            future.set_exception(e)
+            return
+        log.debug(f"{what}: compiled in {time.monotonic() - start:.1f} s, beside the training")
+        future.set_result(compiled)
+
+    threading.Thread(target=work, name=f"compile {what}", daemon=True).start()
+    return future

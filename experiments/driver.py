@@ -2,9 +2,11 @@
 
 `RunOptions` are the runner's options (what a run computes is `cemrl_jax.Config`). `make_driver`
 is the one jitted call per `chunk` generations over a leading seed axis, the state donated; a seed
-that has reached the budget is frozen inside it. `SeedBatch` holds the seeds' states: a finished
-seed leaves the vmapped batch while another still has far to go (`retire_finished`), and its state
-waits, unchanged, for the checkpoints (`full_state`).
+that has reached the budget is frozen inside it. `make_final_evaluation` is the program of the
+final evaluation, called after the driver's call in which a seed reached the budget.
+`SeedBatch` holds the seeds' states: a finished seed leaves the vmapped batch while another still
+has far to go (`retire_finished`), and its state waits, unchanged, for the checkpoints
+(`full_state`).
 """
 
 from __future__ import annotations
@@ -155,17 +157,15 @@ class RunOptions:
 
 
 def make_driver(options: RunOptions, trainer, mesh=None):
-    """`(state, budget) -> (state, metrics, final, progress)` over a leading seed axis, `chunk`
+    """`(state, budget) -> (state, metrics, progress)` over a leading seed axis, `chunk`
     generations per call, the state donated; with a `mesh` (`distributed.seed_mesh`), the seed
     axis of the state and of every output is sharded over its devices.
 
     budget: [] int32, config.total_steps, an argument rather than a constant so that resuming
     with a larger budget reuses the compiled program. metrics: every leaf `[num_seeds, chunk]`,
-    with `active` (a real generation: the seed had not reached the budget before it); final: the
-    final evaluation's row of a seed that reached the budget in this call
-    (`cemrl_jax.core.final_evaluation`, as in `make_train`), every leaf `[num_seeds, 1]`,
-    `active` where it is one (the evaluation runs only in a call where some seed got there);
-    progress: `total_steps` and `generation` after the call, `[num_seeds]`.
+    with `active` (a real generation: the seed had not reached the budget before it); progress:
+    `total_steps` and `generation` after the call, and `crossed` (the seed reached the budget in
+    this call: its final evaluation is due, `make_final_evaluation`), each `[num_seeds]`.
     """
     guard = options.num_seeds > 1 or options.chunk > 1
 
@@ -180,6 +180,7 @@ def make_driver(options: RunOptions, trainer, mesh=None):
         return new_state, {**counters, **metrics, "final_eval": final_eval, "active": active}
 
     def drive(state, budget):
+        before = state.total_steps
         if options.chunk == 1:
             state, metrics = one_generation(state, budget)
             metrics = jax.tree.map(lambda x: x[None], metrics)
@@ -187,39 +188,48 @@ def make_driver(options: RunOptions, trainer, mesh=None):
             state, metrics = jax.lax.scan(
                 lambda s, _: one_generation(s, budget), state, length=options.chunk
             )  # every leaf [chunk]
-        progress = {"total_steps": state.total_steps, "generation": state.generation}
+        crossed = (before < budget) & (state.total_steps >= budget)
+        progress = {"total_steps": state.total_steps, "generation": state.generation,
+                    "crossed": crossed}
         return state, metrics, progress
 
-    def drive_all(state, budget):
-        before = state.total_steps
-        state, metrics, progress = jax.vmap(drive, in_axes=(0, None))(state, budget)
-        crossed = (before < budget) & (state.total_steps >= budget)  # [num_seeds]
-        if trainer.final_eval is None:
-            return state, metrics, {"active": jnp.zeros_like(crossed)[:, None]}, progress
-        # One seed's row has the generation's columns (leaves [num_seeds, chunk, ...] here): its
-        # shapes from the trace above, not from tracing the step or the evaluation once more
-        # (each trace of an MJX rollout costs seconds to tens of seconds).
-        row_shapes = {k: jax.ShapeDtypeStruct(v.shape[2:], v.dtype) for k, v in metrics.items()
-                      if k not in ("final_eval", "active")}
-        batched = jax.vmap(lambda s: core.final_evaluation(trainer, s, row_shapes))
+    drive_all = jax.vmap(drive, in_axes=(0, None))
+    if mesh is None:
+        return jax.jit(drive_all, donate_argnums=0)
+    return distributed.jit_over_seeds(drive_all, mesh, num_replicated=1, donate_argnums=0)
 
-        def skip(state):  # what `batched` returns, the row unmeasured (never read: not active)
-            row = {**row_shapes, "final_eval": jax.ShapeDtypeStruct((), jnp.bool_)}
-            return state, {k: jnp.zeros(crossed.shape + s.shape, s.dtype) for k, s in row.items()}
 
-        # An unbatched predicate: a real branch, taken only in the call where a seed crossed.
-        evaluated, final = jax.lax.cond(crossed.any(), batched, skip, state)
+def row_shapes(metrics_info) -> dict[str, jax.ShapeDtypeStruct]:
+    """One seed's row of a generation (the driver's `metrics`, leaves `[num_seeds, chunk, ...]`,
+    as arrays or shapes) without `final_eval` and `active`: the columns a final evaluation's row
+    fills (`cemrl_jax.core.final_evaluation`)."""
+    return {k: jax.ShapeDtypeStruct(v.shape[2:], v.dtype) for k, v in metrics_info.items()
+            if k not in ("final_eval", "active")}
+
+
+def make_final_evaluation(trainer, shapes: dict, mesh=None):
+    """`((state, crossed)) -> (state, final)`: the final evaluation of every seed that reached
+    the budget (`crossed`, `[num_seeds]` bool, the driver's), as in `make_train`; the other
+    seeds' states pass unchanged. A program of its own, so that it compiles beside the driver
+    and the training rather than before them (its rollout is a second copy of the physics in
+    XLA: ~30 s of hopper's start on a CPU). final: the row (`shapes`, `row_shapes`) of each
+    seed, every leaf `[num_seeds, 1]`, `active` where it is a real one. The state is donated.
+    """
+    batched = jax.vmap(lambda s: core.final_evaluation(trainer, s, shapes))
+
+    def evaluate(state_crossed):
+        state, crossed = state_crossed
+        evaluated, final = batched(state)
 
         def keep_crossed(new, old):
             return jnp.where(crossed.reshape(crossed.shape + (1,) * (new.ndim - 1)), new, old)
 
         state = jax.tree.map(keep_crossed, evaluated, state)
-        final = {k: v[:, None] for k, v in {**final, "active": crossed}.items()}
-        return state, metrics, final, progress
+        return state, {k: v[:, None] for k, v in {**final, "active": crossed}.items()}
 
     if mesh is None:
-        return jax.jit(drive_all, donate_argnums=0)
-    return distributed.jit_over_seeds(drive_all, mesh, num_replicated=1, donate_argnums=0)
+        return jax.jit(evaluate, donate_argnums=0)
+    return distributed.jit_over_seeds(evaluate, mesh, donate_argnums=0)
 
 
 class SeedBatch:

@@ -45,8 +45,14 @@ from experiments.checkpoints import (
     write_run_config,
 )
 from experiments.checks import check_useful
-from experiments.compiling import compile_notice
-from experiments.driver import RunOptions, SeedBatch, make_driver
+from experiments.compiling import compile_beside, compile_notice
+from experiments.driver import (
+    RunOptions,
+    SeedBatch,
+    make_driver,
+    make_final_evaluation,
+    row_shapes,
+)
 from experiments.interrupt import GenerationClock, StopRequest, fmt_duration
 from experiments.progress import Progress, announce, nonfinite_report, setup_logging
 from experiments.resume import restore_run
@@ -132,6 +138,7 @@ class Runner:
         self.clock = GenerationClock()  # measured generation times (for a Ctrl-C's message)
         # the seeds' states, those still training stacked (and sharded over num_devices)
         self.batch = SeedBatch(self.seeds, self.num_devices)
+        self.final = None  # the final evaluation's program, compiling (`_lower`)
         if options.several_processes and options.retire_seeds:
             log.info("several processes: finished seeds stay in the batch (retire_seeds off)")
         try:
@@ -225,19 +232,43 @@ class Runner:
         return step
 
     def _lower(self):
+        """The driver for the active seeds, compiled; their final evaluation's program starts
+        compiling beside it (`self.final`), from the shapes and shardings of its outputs."""
         mesh = self.batch.mesh()
         driver = make_driver(self.options, self.trainer, mesh)
         self.budget = jnp.asarray(self.config.total_steps, jnp.int32)
         if mesh is not None:
             self.batch.state = distributed.shard_seeds(self.batch.state, mesh)
             self.budget = distributed.place(self.budget, distributed.replicated(mesh))
-        if self.pop_mesh is None:
-            return driver.lower(self.batch.state, self.budget).compile()
-        # a copy of the state on every device; the program splits each population over them
-        copies = distributed.replicated(self.pop_mesh)
-        self.batch.state, self.budget = jax.device_put((self.batch.state, self.budget), copies)
-        with jax.set_mesh(self.pop_mesh):
-            return driver.lower(self.batch.state, self.budget).compile()
+        if self.pop_mesh is not None:
+            # a copy of the state on every device; the program splits each population over them
+            copies = distributed.replicated(self.pop_mesh)
+            self.batch.state, self.budget = jax.device_put((self.batch.state, self.budget), copies)
+        with self._population_mesh():
+            step = driver.lower(self.batch.state, self.budget).compile()
+        self.final = None
+        if self.trainer.final_eval is not None:
+            state, metrics, progress = step.out_info
+            evaluation = make_final_evaluation(self.trainer, row_shapes(metrics), mesh)
+
+            def lower():
+                with self._population_mesh():
+                    return evaluation.lower((state, progress["crossed"]))
+
+            self.final = compile_beside("the final evaluation", lower)
+        return step
+
+    def _population_mesh(self):
+        """The population's mesh as the context of a lowering (pop_devices > 1), else none."""
+        return contextlib.nullcontext() if self.pop_mesh is None else jax.set_mesh(self.pop_mesh)
+
+    def _final_evaluation(self, progress) -> dict[str, Any]:
+        """The final evaluation of the seeds that reached the budget in the last call
+        (`progress["crossed"]`, the driver's, on the devices): their rows, on the host."""
+        if not self.final.done():
+            log.info("waiting for the final evaluation's program to compile ...")
+        self.batch.state, final = self.final.result()((self.batch.state, progress["crossed"]))
+        return distributed.to_host(final)
 
     def _retire_finished(self) -> bool:
         """See `SeedBatch.retire_finished`; off with retire_seeds=false."""
@@ -315,12 +346,16 @@ class Runner:
                 int(self.total_steps.max()) > self.config.start_steps
             )
             self.clock.start(learning)
-            batch.state, metrics, final, prog = step(batch.state, self.budget)
+            batch.state, metrics, on_devices = step(batch.state, self.budget)
             # [len(active), chunk] host copies (every process: a gather of the shards)
-            metrics, final, prog = distributed.to_host((metrics, final, prog))
+            metrics, prog = distributed.to_host((metrics, on_devices))
+            due = self.final is not None and prog["crossed"].any()
+            final = self._final_evaluation(on_devices) if due else None
             self.clock.stop()
             wall = round(self.wall_time, 3)
-            rows = batch.rows(metrics, wall) + batch.rows(final, wall)  # final: after its last
+            rows = batch.rows(metrics, wall)
+            if final is not None:  # a seed's final row: after its last generation's
+                rows += batch.rows(final, wall)
             if self.logger is None and self.primary:
                 self.columns = order_columns(list(rows[0]))
                 self.logger = self._make_logger()

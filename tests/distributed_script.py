@@ -5,6 +5,7 @@ Each check prints `ok <check>` or fails with what differs."""
 from __future__ import annotations
 
 import sys
+import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -85,10 +86,13 @@ def check_population_over_devices(num_devices: int) -> None:
     config = tiny_config(**{**POPULATION, "pop_size": 2 * num_devices})
     keys = keys_of(range(2))
     mesh = distributed.population_mesh(num_devices)
-    out = distributed.make_train_over_population(config, mesh)(keys)
-    ref = jax.jit(jax.vmap(make_train(config)))(keys)
-    with jax.set_mesh(mesh):  # what each device holds in the rollout loop
-        text = jax.jit(jax.vmap(make_train(config))).lower(keys).compile().as_text()
+    with tempfile.TemporaryDirectory() as cache:  # the split program's text, compiled once
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        out = distributed.make_train_over_population(config, mesh)(keys)
+        with jax.set_mesh(mesh):  # what each device holds in the rollout loop
+            text = jax.jit(jax.vmap(make_train(config))).lower(keys).compile().as_text()
+        ref = jax.jit(jax.vmap(make_train(config)))(keys)
     rows = -(-(config.pop_size + config.num_eval_episodes) // num_devices)  # padded share
     obs = f"f32[2,{rows},{trainer_obs_size(config)}]"
     assert obs in text, f"no {obs} (2 seeds x a device's share of the play batch) in the program"

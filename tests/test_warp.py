@@ -85,7 +85,7 @@ def test_cem_td3_trains_with_warp_physics_through_the_runner_s_driver():
     """CEM-TD3 on hopper with Warp, 2 seeds vmapped in the runner's driver (4 generations a
     call, the budget reached after 3): finite, no overflow, and a seed past the budget frozen
     (the budget guard is a select under the seed vmap, where Warp refuses a batched model)."""
-    from experiments.driver import RunOptions, make_driver
+    from experiments.driver import RunOptions, make_driver, make_final_evaluation, row_shapes
 
     config = tiny_config(
         env="hopper",
@@ -103,7 +103,9 @@ def test_cem_td3_trains_with_warp_physics_through_the_runner_s_driver():
     trainer = make_trainer(config)
     state = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.key(0), 2))
     driver = make_driver(RunOptions(num_seeds=2, chunk=4), trainer)
-    state, metrics, final, _ = driver(state, jnp.int32(config.total_steps))
+    state, metrics, progress = driver(state, jnp.int32(config.total_steps))
+    evaluation = make_final_evaluation(trainer, row_shapes(metrics))
+    state, final = evaluation((state, progress["crossed"]))
     active = np.asarray(metrics["active"])  # [seeds, chunk]
     steps = np.asarray(metrics["env_steps"])
     assert active[:, 0].all() and not active[:, -1].any()
