@@ -92,7 +92,7 @@ def compile_beside(what: str, lower) -> concurrent.futures.Future:
         except BaseException as e:  # re-raised where the program is needed
             future.set_exception(e)
             return
-        log.debug(f"{what}: compiled in {time.monotonic() - start:.1f} s, beside the training")
+        log.info(f"{what}: compiled in {time.monotonic() - start:.1f} s, beside the training")
         future.set_result(compiled)
 
     threading.Thread(target=work, name=f"compile {what}", daemon=True).start()
