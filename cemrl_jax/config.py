@@ -84,7 +84,10 @@ class Config:
     policy_noise: float = 0.2  # std of the target-policy smoothing noise (TD3)
     noise_clip: float = 0.5  # clip of the target-policy smoothing noise (TD3)
     # --- evaluation ---------------------------------------------------------------------------
-    num_eval_episodes: int = 10  # deterministic episodes of the mean actor, each generation
+    num_eval_episodes: int = 10  # deterministic episodes of the evaluated policy (the CEM mean)
+    # counted steps between evaluations, as the reference (every algorithm but ERL, which tests
+    # its champion every generation); the first generation evaluates; 0 = every generation
+    eval_every: int = 5000
     max_generations: int = 0  # size of the metrics log of train(); 0 = the worst case bound
     # --- speed (never changes results) ---------------------------------------------------------
     loop_unroll: int = 8  # gradient steps per while-loop iteration (masked tail: the same steps)
@@ -98,7 +101,6 @@ class Config:
     action_noise_std: float = 0.1  # Gaussian action noise std (action_noise; td3/multi_td3 explore)
     # --- td3 / multi_td3 baselines (reference distributed.py; num_learners = multi_td3's actors) --
     policy_delay: int = 2  # actor and target updates once every policy_delay critic steps
-    eval_every: int = 5000  # counted steps between evaluations of the actors; 0 = every round
     # --- erl (Khadka & Tumer 2018; defaults of their code, see cemrl_jax/algos/erl.py) -----------
     erl_elite_fraction: float = 0.1  # elites = max(1, int(fraction * pop_size))
     erl_tournament_size: int = 3  # tournament selection among this many random individuals

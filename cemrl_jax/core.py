@@ -42,7 +42,10 @@ Metrics = dict[str, jax.Array]
 
 class Trainer(NamedTuple):
     init: Any  # (key) -> state, with `total_steps` and `generation` ([] int32) fields
-    step: Any  # (state) -> (state, Metrics): one whole generation (or round)
+    # (state, active=True) -> (state, Metrics): one whole generation (or round). active=False
+    # ([] bool, traced): the caller discards the result (a seed past its budget, vmapped with
+    # seeds that are not), so the step skips its work: no episode, no gradient step.
+    step: Any
     env: Env
     actor: Actor
     obs_size: int  # env's observation size (traced once here: Brax's property runs reset)
@@ -240,7 +243,7 @@ def step_within_budget(step, state, budget) -> tuple[Any, Metrics, jax.Array]:
     Warp's `custom_vmap` refuses a batched model.
     """
     active = within_budget(state, budget)
-    new_state, metrics = step(state)
+    new_state, metrics = step(state, active)  # a finished seed's episodes never hold the batch
     new_state = jax.tree.map(lambda new, old: jnp.where(active, new, old), new_state, state)
     metrics = jax.tree.map(lambda m: jnp.where(active, m, jnp.zeros_like(m)), metrics)
     return new_state, metrics, active
@@ -275,7 +278,8 @@ def make_train(config: Config, trainer: Trainer):
         def generation(carry):
             state, log = carry
             row = state.generation
-            state, metrics = trainer.step(state)
+            # Under vmap a finished seed runs the body too (its result discarded): let it idle.
+            state, metrics = trainer.step(state, running(carry))
             return state, write(log, row, {**metrics, "final_eval": jnp.bool_(False)})
 
         state, log = jax.lax.while_loop(running, generation, (state, log))

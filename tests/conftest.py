@@ -50,6 +50,7 @@ TINY = dict(
     batch_size=16,
     buffer_size=1_000,
     num_eval_episodes=2,
+    eval_every=0,  # evaluate every generation (test_algos.py checks the default schedule)
     loop_unroll=1,  # compiles faster; test_unroll.py checks that unrolling changes nothing
 )
 

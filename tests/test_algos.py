@@ -27,9 +27,10 @@ BASE = dict(
 # CEM alone searches slowly: a smaller actor and a larger, slower-decaying variance. CEM-TD3's
 # own learning check is tests/test_train.py's (one compilation of it is enough per suite).
 CASES = {
-    "cem_ddpg": dict(total_steps=6_000),
+    "cem_ddpg": dict(total_steps=6_000, eval_every=500),  # generations of 200 steps: every 3rd
     "cem": dict(
-        total_steps=40_000, actor_hidden=(4,), sigma_init=3e-2, damp_init=3e-2, damp_final=1e-2
+        total_steps=40_000, actor_hidden=(4,), sigma_init=3e-2, damp_init=3e-2, damp_final=1e-2,
+        eval_every=1_000,
     ),
     "td3": dict(total_steps=1_500, eval_every=70),  # rounds of 20 steps: every 4th evaluates
     "multi_td3": dict(total_steps=1_500, num_learners=3, eval_every=0),  # every round
@@ -67,7 +68,8 @@ def rows(metrics, seed, name):
 
 
 def _eval_schedule(config, before):
-    """NumPy model of the baselines' evaluations: the steps of the latest one, row by row."""
+    """NumPy model of the reference's evaluations (the first round, then once `eval_every`
+    counted steps have passed since the last): the steps of the latest one, row by row."""
     latest, next_eval, out = 0, 0, []
     for steps in before:
         if steps >= next_eval:
@@ -76,9 +78,12 @@ def _eval_schedule(config, before):
     return np.array(out)
 
 
-def test_baselines_evaluate_only_when_due(run):
+def test_evaluations_come_only_when_due(run):
+    """Every algorithm but ERL (whose champion is tested every generation, as in its code)
+    evaluates on the reference's schedule and carries the latest evaluation between."""
     config, _, m = run
-    if "evaluated" not in m:
+    assert ("evaluated" in m) == (config.algo != "erl")
+    if config.algo == "erl":
         return
     for seed in range(NUM_SEEDS):
         before = np.concatenate([[0], rows(m, seed, "env_steps")[:-1]])
@@ -107,8 +112,8 @@ def test_trainer_contract(run):
         assert int(state.generation[seed]) == num_rows
         assert int(state.total_steps[seed]) == env_steps[-1] >= config.total_steps
         np.testing.assert_array_equal(rows(m, seed, "generation"), np.arange(1, num_rows + 1))
-        # The policy evaluated in a row is the one formed before that row's counted steps; the
-        # baselines evaluate once eval_every steps have passed since their last evaluation.
+        # The policy evaluated in a row is the one formed before that row's counted steps,
+        # evaluated once eval_every steps have passed since the last evaluation (ERL: always).
         before = np.concatenate([[0], env_steps[:-1]])
         expected = _eval_schedule(config, before) if "evaluated" in m else before
         np.testing.assert_array_equal(eval_steps, expected)

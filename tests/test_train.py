@@ -8,9 +8,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import EDGE_CONFIG, buffer_rows, check_generation, edge_done_rule, tiny_config
+from conftest import (
+    EDGE_CONFIG,
+    TINY,
+    buffer_rows,
+    check_generation,
+    edge_done_rule,
+    tiny_config,
+)
 
-from cemrl_jax import make_train, make_trainer
+from cemrl_jax import Config, make_train, make_trainer
 from cemrl_jax.rollout import rollout
 
 # Calibration (16 seeds, this config, these XLA flags): the initial mean actor scores -2.6..7.7;
@@ -283,8 +290,9 @@ def test_a_seed_past_the_budget_keeps_its_state_without_batching_the_steps_const
         x: jax.Array
         total_steps: jax.Array
 
-    def step(state):
-        return State(lookup(state.x), state.total_steps + 5), {"moved": state.x.sum() + 1.0}
+    def step(state, active=True):
+        moved = {"moved": state.x.sum() + 1.0, "told": jnp.asarray(active, jnp.float32) + 1.0}
+        return State(lookup(state.x), state.total_steps + 5), moved
 
     states = State(jnp.ones((2, 3)), jnp.array([0, 10], jnp.int32))
     new, metrics, active = jax.jit(jax.vmap(lambda s: step_within_budget(step, s, 10)))(states)
@@ -292,3 +300,26 @@ def test_a_seed_past_the_budget_keeps_its_state_without_batching_the_steps_const
     np.testing.assert_array_equal(np.asarray(new.x), [[1.0, 2.0, 3.0], [1.0, 1.0, 1.0]])
     np.testing.assert_array_equal(np.asarray(new.total_steps), [5, 10])
     np.testing.assert_array_equal(np.asarray(metrics["moved"]), [4.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(metrics["told"]), [2.0, 0.0])  # the step knew
+
+
+@pytest.mark.parametrize("algo", ["cem_td3", "td3", "erl"])
+def test_an_inactive_step_plays_nothing_and_learns_nothing(algo):
+    """`step(state, active=False)` (a seed past its budget, whose result is discarded): no
+    episode holds the play batch and no gradient step runs (that an active one is the plain step
+    is what test_vmap_over_seeds_equals_single_runs and tests/test_driver.py check)."""
+    config = Config(**{**TINY, "algo": algo, "start_steps": 20, "total_steps": 400})
+    trainer = make_trainer(config)
+    step = jax.jit(trainer.step)
+    state = trainer.init(jax.random.key(0))
+    for _ in range(3):  # past start_steps: the next generation would learn
+        state, _ = step(state)
+    _, plain = step(state)
+    idle_state, idle = step(state, False)
+    assert int(plain["play_steps" if "play_steps" in plain else "env_steps"]) > 0
+    assert int(idle_state.total_steps) == int(state.total_steps)  # nothing counted
+    if "play_steps" in idle:
+        assert int(idle["play_steps"]) == 0
+    steps = [k for k in ("actor_steps", "critic_steps") if k in plain]
+    assert steps and all(int(plain[k]) > 0 for k in steps), plain.keys()
+    assert all(int(idle[k]) == 0 for k in steps)

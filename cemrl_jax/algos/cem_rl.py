@@ -11,15 +11,24 @@ One generation, all on device, no host round-trip:
              each; then all L actor blocks (actor_steps steps each, fresh Adam, loss -Q1) run at
              once, vmapped, learner i against snapshot i (cemrl_jax.algos.gradient_schedule);
   3. play    every individual plays one deterministic episode (its return is its fitness) in one
-             vmapped batch together with `num_eval_episodes` episodes of the mean actor;
+             vmapped batch, with `num_eval_episodes` episodes of the mean actor when due;
   4. store   the population's valid transitions enter the replay buffer; they count as steps;
   5. tell    the top num_elites by fitness give the new mean and variance (cem.tell).
 
-The evaluated mean actor is the one that generated this population, i.e. the mean formed at
-`total_steps` counted steps before this generation; metrics log it against those steps
-(`eval_env_steps`). Evaluation steps are neither counted nor stored, as in the reference. Once
-the budget is reached, the final mean (after the last `tell`, the one the reference scores last)
-is evaluated once more, uncounted: the last row, at the final step count
+Evaluation, as in the reference: the mean actor is evaluated in the first generation and then
+whenever `eval_every` (5,000) counted steps have passed since the last evaluation (checked at
+the start of a generation; `eval_every=0`: every generation). The evaluated mean is the one
+that generated this population, i.e. the reference's new mean after the previous `tell`, formed
+at `total_steps` counted steps before this generation; metrics log it against those steps
+(`eval_env_steps`). Its episodes ride in the generation's play batch; in the other generations
+those slots are inactive (`rollout_batch(active=...)`) and cost no physics steps: a mean actor
+that stands still survives the whole time limit, so evaluating it every generation would make
+each generation of a terminating task cost `episode_length` steps however short the
+population's episodes. The population's episodes, and so the training, are the same either way.
+Every row logs the latest evaluation (`eval_return`, `eval_return_std`, `eval_env_steps`) and
+`evaluated` (this generation did). Evaluation steps are neither counted nor stored, as in the
+reference. Once the budget is reached, the final mean (after the last `tell`, the one the
+reference scores last) is evaluated once more, uncounted: the last row, at the final step count
 (`cemrl_jax.core.final_evaluation`, used by `make_train` and by the runner alike).
 
 `metrics["play_steps"]` is the number of time steps the play batch ran: the longest of its
@@ -75,6 +84,9 @@ class TrainState:
     actor_steps: jax.Array  # [] int32 counted env steps of the previous generation
     generation: jax.Array  # [] int32 generations completed
     mixing: mixing_lib.MixingState | None = None  # importance_mixing's archive, else None
+    eval_returns: jax.Array | None = None  # [num_eval_episodes] the latest evaluation's returns
+    eval_steps: jax.Array | None = None  # [] int32 counted steps at which that mean was formed
+    next_eval: jax.Array | None = None  # [] int32 a generation starting at >= this many evaluates
 
 
 def fitness_metrics(config: Config, fitness: jax.Array, num_learners: int) -> Metrics:
@@ -92,11 +104,18 @@ def fitness_metrics(config: Config, fitness: jax.Array, num_learners: int) -> Me
     return metrics
 
 
-def _batch_active(pop_active: jax.Array | None, num_more: int) -> jax.Array | None:
-    """`rollout_batch`'s active flags: the population's, then `num_more` active episodes."""
-    if pop_active is None:
-        return None
-    return jnp.concatenate([pop_active, jnp.ones((num_more,), bool)])
+def _batch_active(
+    pop_active: jax.Array | None, pop_size: int, num_eval: int, evaluate, num_more: int = 0,
+    more=True,
+) -> jax.Array:
+    """`rollout_batch`'s active flags [pop_size + num_eval + num_more]: the population's (None:
+    all), then the `num_eval` evaluation episodes, active if `evaluate` ([] bool), then
+    `num_more` episodes, active if `more` ([] bool)."""
+    return jnp.concatenate([
+        jnp.ones((pop_size,), bool) if pop_active is None else pop_active,
+        jnp.full((num_eval,), evaluate, bool),
+        jnp.full((num_more,), more, bool),
+    ])
 
 
 def play(
@@ -107,16 +126,18 @@ def play(
     pop_params: Params,
     mean_params: Params,
     pop_active: jax.Array | None = None,
+    evaluate: jax.Array | bool = True,
 ) -> tuple[Episode, Episode]:
     """The population's episodes and the mean actor's evaluation episodes, in one vmapped batch.
 
     `pop_active` [pop_size] bool (None: all): an inactive individual's episode is empty (length
-    0, return 0, nothing valid; see `rollout_batch`). Returns (population episodes, evaluation
-    episodes), every leaf [pop_size | num_eval, ...].
+    0, return 0, nothing valid; see `rollout_batch`); so are the evaluation episodes unless
+    `evaluate` ([] bool). Returns (population episodes, evaluation episodes), every leaf
+    [pop_size | num_eval, ...].
     """
     pop_size, num_eval = config.pop_size, config.num_eval_episodes
     batch_params = concat(pop_params, broadcast(mean_params, num_eval))
-    active = _batch_active(pop_active, num_eval)
+    active = _batch_active(pop_active, pop_size, num_eval, evaluate)
     episodes = core.play(key, env, actor, config.episode_length, batch_params, active=active)
     # every leaf [pop_size + num_eval, episode_length, ...]
     return take(episodes, slice(0, pop_size)), take(episodes, slice(pop_size, None))
@@ -131,6 +152,8 @@ def play_noisy(
     mean_params: Params,
     learner_params: Params,
     pop_active: jax.Array | None = None,
+    evaluate: jax.Array | bool = True,
+    noisy_active: jax.Array | bool = True,
 ) -> tuple[Episode, Episode, Episode]:
     """`play` plus one episode per learner with Gaussian action noise, in the same batch.
 
@@ -144,7 +167,7 @@ def play_noisy(
     std = jnp.zeros((num,)).at[pop_size + num_eval :].set(config.action_noise_std)
     key_play, key_noise = jax.random.split(key)
     noise = std[:, None, None] * jax.random.normal(key_noise, (num, length, env.action_size))
-    active = _batch_active(pop_active, num_eval + num_noisy)
+    active = _batch_active(pop_active, pop_size, num_eval, evaluate, num_noisy, noisy_active)
     episodes = core.play(key_play, env, actor, length, batch_params, noise, active=active)
     return (
         take(episodes, slice(0, pop_size)),
@@ -204,6 +227,9 @@ def make_trainer(config: Config) -> Trainer:
             mixing=(
                 mixing_lib.init(cem_state.mean, cem_state.var, num_cem_only) if mixing else None
             ),
+            eval_returns=jnp.zeros((config.num_eval_episodes,)),
+            eval_steps=zero,
+            next_eval=zero,  # the first generation evaluates
         )
 
     def final_eval(state: TrainState) -> tuple[TrainState, Metrics]:
@@ -214,28 +240,34 @@ def make_trainer(config: Config) -> Trainer:
         episodes = core.play(key, env, actor, config.episode_length, params)
         returns = episodes.episode_return
         named = {"eval_return": returns, "physics_overflow": episodes.physics_overflow}
+        # The state is left as it was: a run resumed with a larger budget goes on as if
+        # uninterrupted (its evaluation schedule included).
         return state, {
+            "evaluated": jnp.bool_(True),
             "eval_return": returns.mean(),
             "eval_return_std": returns.std(),
             "play_steps": episodes.length.max(),
             "nonfinite": guards.nonfinite_mask(named),
         }
 
-    def step(state: TrainState) -> tuple[TrainState, Metrics]:
+    def step(state: TrainState, active=True) -> tuple[TrainState, Metrics]:
+        """One generation; `active=False` ([] bool): its result is discarded (a seed past its
+        budget, vmapped with others), so it plays no episode and takes no gradient step."""
         # key_mix: its own stream (not derived from key_ask, which cem.ask splits: fold_in(k, i)
         # can equal split(k, n)[i]).
         key, key_ask, key_grad, key_play, key_mix = jax.random.split(state.key, 5)
         # every leaf [pop_size, ...], split over a population mesh's devices if there is one
         pop_params = constrain_population(cem.ask(key_ask, state.cem))
-        critic, buffer, metrics, pop_active = state.critic, state.replay, {}, None
+        critic, buffer, metrics = state.critic, state.replay, {}
+        pop_active = jnp.full((config.pop_size,), active, bool)
         if mixing:
             pop_params, reused, old_fitness = mix_population(
                 config, key_mix, state, pop_params, num_learners
             )
-            pop_active = ~reused  # a reused individual is not played again
+            pop_active = pop_active & ~reused  # a reused individual is not played again
 
         if uses_critic:
-            learning = state.total_steps > config.start_steps
+            learning = (state.total_steps > config.start_steps) & active
             actor_steps = jnp.where(learning, state.actor_steps, 0)  # 0 steps = phase skipped
             learners = take(pop_params, slice(0, num_learners))
             trained, critic, metrics = gradient_phase(
@@ -243,13 +275,15 @@ def make_trainer(config: Config) -> Trainer:
             )
             pop_params = jax.tree.map(lambda p, t: p.at[:num_learners].set(t), pop_params, trained)
 
+        evaluate = (state.total_steps >= state.next_eval) & active  # [] bool
         if action_noise:
             pop_episodes, eval_episodes, noisy_episodes = play_noisy(
-                config, env, actor, key_play, pop_params, state.cem.mean, trained, pop_active
+                config, env, actor, key_play, pop_params, state.cem.mean, trained, pop_active,
+                evaluate, active,
             )
         else:
             pop_episodes, eval_episodes = play(
-                config, env, actor, key_play, pop_params, state.cem.mean, pop_active
+                config, env, actor, key_play, pop_params, state.cem.mean, pop_active, evaluate
             )
         fitness = pop_episodes.episode_return  # [pop_size]
         counted = pop_episodes.length.sum()  # a reused individual's empty episode counts 0
@@ -285,6 +319,12 @@ def make_trainer(config: Config) -> Trainer:
             actor_steps=counted,
             generation=state.generation + 1,
             mixing=mixing_state,
+            # the latest evaluation, carried over the generations that do not evaluate
+            eval_returns=jnp.where(evaluate, eval_episodes.episode_return, state.eval_returns),
+            eval_steps=jnp.where(evaluate, state.total_steps, state.eval_steps),
+            next_eval=jnp.where(
+                evaluate, state.total_steps + config.eval_every, state.next_eval
+            ).astype(jnp.int32),
         )
         played = [pop_episodes, eval_episodes] + ([noisy_episodes] if action_noise else [])
         # Time steps the play batch ran (each one physics step of every slot, under vmap).
@@ -294,7 +334,8 @@ def make_trainer(config: Config) -> Trainer:
         if action_noise:
             metrics["noisy_return"] = noisy_episodes.episode_return.mean()
         metrics = {
-            **core.metrics_header(new_state, state.total_steps, eval_episodes.episode_return),
+            **core.metrics_header(new_state, new_state.eval_steps, new_state.eval_returns),
+            "evaluated": evaluate,
             **fitness_metrics(config, fitness, num_learners),
             **metrics,
             "var_mean": cem_lib.tree_mean(cem_state.var),

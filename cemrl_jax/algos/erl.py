@@ -179,8 +179,9 @@ def make_trainer(config: Config) -> Trainer:
             generation=zero,
         )
 
-    def play(key, state: ERLState):
-        """Population (individual-major), learner and champion episodes in one batch."""
+    def play(key, state: ERLState, active=True):
+        """Population (individual-major), learner and champion episodes in one batch (all
+        empty unless `active`, [] bool)."""
         key_ou, key_play = jax.random.split(key)
         ou = ou_noise(key_ou, state.ou_state, length)  # [T, action_size]
         params = core.concat(
@@ -190,7 +191,8 @@ def make_trainer(config: Config) -> Trainer:
         )
         noise = jnp.zeros((num_pop_episodes + 1 + num_eval, length, action_size))
         noise = noise.at[num_pop_episodes].set(OU_SCALE * ou)
-        episodes = core.play(key_play, env, actor, length, params, noise)
+        flags = jnp.full((num_pop_episodes + 1 + num_eval,), active, bool)
+        episodes = core.play(key_play, env, actor, length, params, noise, active=flags)
         stored = core.take(episodes, slice(0, num_pop_episodes + 1))  # population, learner
         learner_length = stored.length[-1]
         ou_state = jnp.where(learner_length > 0, ou[jnp.maximum(learner_length - 1, 0)], ou[0])
@@ -217,9 +219,11 @@ def make_trainer(config: Config) -> Trainer:
             "nonfinite": guards.nonfinite_mask(named),
         }
 
-    def step(state: ERLState) -> tuple[ERLState, dict[str, jax.Array]]:
+    def step(state: ERLState, active=True) -> tuple[ERLState, dict[str, jax.Array]]:
+        """One generation; `active=False` ([] bool): its result is discarded (a seed past its
+        budget, vmapped with others), so it plays no episode and takes no gradient step."""
         key, key_play, key_evolve, key_learn = jax.random.split(state.key, 4)
-        stored, evaluation, ou_state = play(key_play, state)
+        stored, evaluation, ou_state = play(key_play, state, active)
         returns = stored.episode_return[:num_pop_episodes].reshape(pop_size, num_evals)
         fitness = returns.mean(axis=1)  # [pop_size]
         buffer = replay.add(state.replay, stored.transitions, stored.mask)

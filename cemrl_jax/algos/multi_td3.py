@@ -99,10 +99,11 @@ def make_trainer(config: Config) -> Trainer:
             generation=zero,
         )
 
-    def play(key, params: Params, random_phase: jax.Array, evaluate: jax.Array):
+    def play(key, params: Params, random_phase: jax.Array, evaluate: jax.Array, explore=True):
         """[num] exploration episodes and [num * num_eval] evaluation episodes, one batch.
 
-        The evaluation episodes are played only if `evaluate` ([] bool); else they are empty.
+        The evaluation episodes are played only if `evaluate` ([] bool), the exploration ones
+        only if `explore` ([] bool); else they are empty.
         """
         key_noise, key_play = jax.random.split(key)
         batch_params = core.concat(
@@ -113,7 +114,9 @@ def make_trainer(config: Config) -> Trainer:
         random = jnp.concatenate(
             [jnp.broadcast_to(random_phase, (num,)), jnp.zeros((num * num_eval,), bool)]
         )
-        active = jnp.concatenate([jnp.ones((num,), bool), jnp.full((num * num_eval,), evaluate)])
+        active = jnp.concatenate(
+            [jnp.full((num,), explore, bool), jnp.full((num * num_eval,), evaluate, bool)]
+        )
         episodes = core.play(key_play, env, actor, length, batch_params, noise, random, active)
         return core.take(episodes, slice(0, num)), core.take(episodes, slice(num, None))
 
@@ -141,11 +144,13 @@ def make_trainer(config: Config) -> Trainer:
             "nonfinite": guards.nonfinite_mask(named),
         }
 
-    def step(state: MultiTD3State) -> tuple[MultiTD3State, dict[str, jax.Array]]:
+    def step(state: MultiTD3State, active=True) -> tuple[MultiTD3State, dict[str, jax.Array]]:
+        """One round; `active=False` ([] bool): its result is discarded (a seed past its budget,
+        vmapped with others), so it plays no episode and takes no gradient step."""
         key, key_play, key_train = jax.random.split(state.key, 3)
         random_phase = state.total_steps < config.start_steps
-        evaluate = state.total_steps >= state.next_eval
-        explore, evaluation = play(key_play, state.actors.params, random_phase, evaluate)
+        evaluate = (state.total_steps >= state.next_eval) & active
+        explore, evaluation = play(key_play, state.actors.params, random_phase, evaluate, active)
         buffer = replay.add(state.replay, explore.transitions, explore.mask)
         counted = explore.length.sum()
 
