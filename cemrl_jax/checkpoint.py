@@ -225,6 +225,7 @@ class Checkpointer:
                 f"checkpoint {self.directory / str(generation)} does not fit this config: {shown}"
             )
         ocp = self._ocp
+        _ignore_closed_loop_callbacks()  # before the read: a failing one's callbacks come at once
         try:
             restored = self._manager.restore(
                 generation, args=ocp.args.Composite(arrays=ocp.args.StandardRestore())
@@ -233,7 +234,6 @@ class Checkpointer:
             if sorted(stored) != [f"{i:05d}" for i in range(len(saved))]:
                 raise ValueError("the stored leaves are not those its metadata lists")
         except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many kinds
-            _ignore_closed_loop_callbacks()
             raise self._damaged(generation, saved, e) from e
         payload = restored.arrays
         target_leaves, treedef = jax.tree.flatten(target)

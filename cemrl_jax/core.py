@@ -22,6 +22,7 @@ algorithm built on it) does not import Brax.
 
 from __future__ import annotations
 
+import inspect
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
@@ -42,9 +43,10 @@ Metrics = dict[str, jax.Array]
 
 class Trainer(NamedTuple):
     init: Any  # (key) -> state, with `total_steps` and `generation` ([] int32) fields
-    # (state, active=True) -> (state, Metrics): one whole generation (or round). active=False
-    # ([] bool, traced): the caller discards the result (a seed past its budget, vmapped with
-    # seeds that are not), so the step skips its work: no episode, no gradient step.
+    # (state) -> (state, Metrics): one whole generation (or round). It may take a second
+    # argument, `active` ([] bool, traced, default True): False when the caller discards the
+    # result (a seed past its budget, vmapped with seeds that are not), so that it can skip its
+    # work (no episode, no gradient step); `step_of` passes it only to a step that takes it.
     step: Any
     env: Env
     actor: Actor
@@ -227,6 +229,17 @@ def final_evaluation(trainer: Trainer, state, row_shapes: dict) -> tuple[Any, Me
 # --- the budget ---------------------------------------------------------------------------------
 
 
+def step_of(trainer: Trainer):
+    """`(state, active) -> (state, Metrics)`: `trainer.step`, told whether its result is kept
+    if it takes an `active` argument (the built-in algorithms), else called with the state
+    alone (an algorithm registered from outside that does not)."""
+    step = trainer.step
+    params = inspect.signature(step).parameters
+    if "active" in params or len(params) >= 2:
+        return step
+    return lambda state, active: step(state)
+
+
 def within_budget(state, budget) -> jax.Array:
     """[] bool: the seed has counted fewer than `budget` steps, so it plays another generation."""
     return state.total_steps < budget
@@ -234,6 +247,9 @@ def within_budget(state, budget) -> jax.Array:
 
 def step_within_budget(step, state, budget) -> tuple[Any, Metrics, jax.Array]:
     """One generation of a seed within the budget; a seed past it keeps its state (zero metrics).
+
+    `step`: `(state, active) -> (state, Metrics)` (`step_of`); a seed past the budget runs it
+    with `active` False, so its episodes never hold a batch vmapped over seeds.
 
     Returns (state, metrics, active): `active` [] bool says the generation ran.
 
@@ -259,6 +275,7 @@ def make_train(config: Config, trainer: Trainer):
     """
     max_generations = config.generation_bound
     num_rows = max_generations + 1
+    step = step_of(trainer)
 
     def train(key: jax.Array):
         state = trainer.init(key)
@@ -279,7 +296,7 @@ def make_train(config: Config, trainer: Trainer):
             state, log = carry
             row = state.generation
             # Under vmap a finished seed runs the body too (its result discarded): let it idle.
-            state, metrics = trainer.step(state, running(carry))
+            state, metrics = step(state, running(carry))
             return state, write(log, row, {**metrics, "final_eval": jnp.bool_(False)})
 
         state, log = jax.lax.while_loop(running, generation, (state, log))

@@ -285,6 +285,16 @@ def constrain_population(tree, axis: int = 0):
     return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, spec), tree)
 
 
+def whole_population(tree):
+    """`tree` whole on every device of the population mesh being traced under (`jax.set_mesh`);
+    unchanged without one. For state computed from the split play batch that must leave a
+    generation as the state came in, replicated (the latest evaluation's returns)."""
+    mesh = jax.sharding.get_abstract_mesh()
+    if mesh.empty or POP not in mesh.axis_names:
+        return tree
+    return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, P()), tree)
+
+
 def make_train_over_population(config, mesh: Mesh, trainer=None):
     """`train(keys) -> (state, metrics)`: `jax.vmap(make_train(config))` with every population
     split over `mesh` (`population_mesh`); the seeds (`keys`' leading axis) stay on every device.

@@ -168,13 +168,14 @@ def make_driver(options: RunOptions, trainer, mesh=None):
     this call: its final evaluation is due, `make_final_evaluation`), each `[num_seeds]`.
     """
     guard = options.num_seeds > 1 or options.chunk > 1
+    step = core.step_of(trainer)
 
     def one_generation(state, budget):
         if not guard:  # the loop never calls past the budget, so nothing to freeze
             active = core.within_budget(state, budget)
             new_state, metrics = trainer.step(state)
         else:  # a finished seed keeps its state
-            new_state, metrics, active = core.step_within_budget(trainer.step, state, budget)
+            new_state, metrics, active = core.step_within_budget(step, state, budget)
         counters = {"generation": new_state.generation, "env_steps": new_state.total_steps}
         final_eval = jnp.bool_(False)
         return new_state, {**counters, **metrics, "final_eval": final_eval, "active": active}

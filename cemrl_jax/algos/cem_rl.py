@@ -63,7 +63,7 @@ from cemrl_jax.algos import AlgoSpec, register
 from cemrl_jax.algos.gradient_schedule import gradient_phase
 from cemrl_jax.config import VARIANTS, Config
 from cemrl_jax.core import Metrics, Trainer, broadcast, concat, take
-from cemrl_jax.distributed import constrain_population
+from cemrl_jax.distributed import constrain_population, whole_population
 from cemrl_jax.networks import Actor
 from cemrl_jax.rollout import Episode
 from cemrl_jax.td3 import CriticState
@@ -320,7 +320,9 @@ def make_trainer(config: Config) -> Trainer:
             generation=state.generation + 1,
             mixing=mixing_state,
             # the latest evaluation, carried over the generations that do not evaluate
-            eval_returns=jnp.where(evaluate, eval_episodes.episode_return, state.eval_returns),
+            eval_returns=whole_population(
+                jnp.where(evaluate, eval_episodes.episode_return, state.eval_returns)
+            ),
             eval_steps=jnp.where(evaluate, state.total_steps, state.eval_steps),
             next_eval=jnp.where(
                 evaluate, state.total_steps + config.eval_every, state.next_eval
