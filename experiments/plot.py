@@ -10,7 +10,8 @@ their whole config apart from the seed (algorithm, environment, budget, every hy
 the options that never change results, `loop_unroll`, `flat_optimizer` and `presample_draws`,
 aside), so runs of another budget or setting become curves of their own instead of extra seeds.
 A curve shows the mean over seeds with a 68% confidence band (mean ± one standard error) and the
-median dotted;
+median dotted. An evaluation column (`eval_*`) is drawn from the rows that evaluated (the others
+repeat the latest); `--y` another column draws every row against `env_steps`;
 `--by` names the keys its label shows (the keys in which curves of the same label differ are
 added). Seeds are interpolated onto a common grid that ends where the shortest of them ends; the
 command says so whenever that cuts a longer seed. It prints what it grouped. Works on runs that
@@ -106,10 +107,13 @@ def load_groups(runs: list[Path], y: str) -> list[Group]:
             continue
         key = tuple(sorted((k, _freeze(v)) for k, v in config.items() if k not in SAME_RESULTS))
         group = groups.setdefault(key, Group(config["env"], config))
-        x_name = "eval_env_steps" if "eval_env_steps" in metrics else "env_steps"
+        # An evaluation column against the steps at which the evaluated policy was formed, in
+        # the rows that measured it (the others repeat the latest); any other column per row.
+        of_eval = y.startswith("eval_") and "eval_env_steps" in metrics
+        x_name = "eval_env_steps" if of_eval else "env_steps"
         for seed in np.unique(metrics["seed"]):
             rows = metrics["seed"] == seed
-            if "evaluated" in metrics:  # the baselines repeat their latest evaluation between
+            if of_eval and "evaluated" in metrics:
                 rows &= metrics["evaluated"] != 0
             x, values = metrics[x_name][rows], metrics[y][rows]
             order = np.argsort(x, kind="stable")
