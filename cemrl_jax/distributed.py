@@ -270,6 +270,12 @@ def check_population_devices(num_devices: int, pop_size: int, available: int | N
         )
 
 
+def _under_population_mesh() -> bool:
+    """Traced under a mesh (`jax.set_mesh`) with the population's `POP` axis."""
+    mesh = jax.sharding.get_abstract_mesh()
+    return not mesh.empty and POP in mesh.axis_names
+
+
 def constrain_population(tree, axis: int = 0):
     """`tree` with every leaf's `axis` (the population, or a batch of its episodes) split over the
     `POP` axis of the mesh being traced under (`jax.set_mesh`); unchanged without one.
@@ -278,8 +284,7 @@ def constrain_population(tree, axis: int = 0):
     hidden and the hint would say "whole on every device"). A length that does not divide evenly
     (the play batch with its evaluation episodes) is padded by the partitioner.
     """
-    mesh = jax.sharding.get_abstract_mesh()
-    if mesh.empty or POP not in mesh.axis_names:
+    if not _under_population_mesh():
         return tree
     spec = P(*([None] * axis), POP)
     return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, spec), tree)
@@ -289,8 +294,7 @@ def whole_population(tree):
     """`tree` whole on every device of the population mesh being traced under (`jax.set_mesh`);
     unchanged without one. For state computed from the split play batch that must leave a
     generation as the state came in, replicated (the latest evaluation's returns)."""
-    mesh = jax.sharding.get_abstract_mesh()
-    if mesh.empty or POP not in mesh.axis_names:
+    if not _under_population_mesh():
         return tree
     return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, P()), tree)
 
