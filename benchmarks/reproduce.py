@@ -226,9 +226,10 @@ LAUNCHES = "launches.txt"  # in a run directory: one line per launch, "<date> <c
 
 
 def head_commit() -> str | None:
-    """The checkout's short commit, or None outside a git checkout."""
-    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                          text=True).stdout.strip() or None
+    """The checkout's short commit; outside a git checkout (a copy of the tree sent to another
+    machine) `$CEMRL_COMMIT` if set, else None."""
+    git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    return git.stdout.strip() or os.environ.get("CEMRL_COMMIT") or None
 
 
 def record_launch(run_dir: Path, how: str) -> None:

@@ -21,6 +21,9 @@ PHYSICS = ("jax", "warp")  # MJX's implementations: its JAX code, or MuJoCo Warp
 # How MuJoCo Warp replays its kernels (warp.JaxCallableGraphMode): auto = MJX's choice (a CUDA
 # graph captured by Warp on a GPU, plain launches on a CPU); the others need a GPU but none.
 WARP_GRAPH_MODES = ("auto", "none", "warp", "warp_staged", "warp_staged_ex")
+# How MJX's JAX solver runs its line search (cemrl_jax.envs.use_early_exit_linesearch): the same
+# results either way; early_exit stops once no world of the batch is still searching.
+LINESEARCHES = ("auto", "scan", "early_exit")
 # The appendices' variants (bool fields): an algorithm's spec lists the ones it implements.
 VARIANTS = ("importance_mixing", "action_noise")
 WEIGHTS = ("log", "uniform")
@@ -43,6 +46,14 @@ class Config:
     # halfcheetah/hopper/walker2d with their XML's 4 and 50.
     solver_iterations: int = 0  # Newton iterations per physics step (opt.iterations)
     solver_ls_iterations: int = 0  # line-search iterations per Newton iteration (opt.ls_iterations)
+    # The line search of MJX's JAX solver: scan (MJX's own: under vmap every world computes all
+    # ls_iterations iterations, the converged ones' results discarded) | early_exit (a while loop
+    # that ends once no world of the batch is still searching) | auto (early_exit where it
+    # measured faster: on CPU, and on a GPU when ls_iterations >= 50; scan elsewhere). The same
+    # numbers, bit for bit on CPU (tests/test_linesearch.py); on a GPU early_exit's host round
+    # trip per iteration costs more than the bodies it skips at ls_iterations 4 and 10
+    # (benchmarks/linesearch.py).
+    linesearch: str = "auto"
     # MJX implementation (backend=mjx): jax (MJX's JAX code, as Brax) | warp (MuJoCo Warp, the
     # warp-lang package; the same model, float32 differences only: benchmarks/physics.py).
     physics: str = "jax"
@@ -347,6 +358,10 @@ def _check_values(c: Config) -> None:
     )
     _require(c.backend in BACKENDS, f"backend={c.backend!r} is unknown; valid: {BACKENDS}")
     _require(c.physics in PHYSICS, f"physics={c.physics!r} is unknown; valid: {PHYSICS}")
+    _require(
+        c.linesearch in LINESEARCHES,
+        f"linesearch={c.linesearch!r} is unknown; valid: {LINESEARCHES}",
+    )
     _require(
         c.warp_graph_mode in WARP_GRAPH_MODES,
         f"warp_graph_mode={c.warp_graph_mode!r} is unknown; valid: {WARP_GRAPH_MODES}",

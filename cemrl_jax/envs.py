@@ -23,9 +23,11 @@ a_min=...)`, a keyword JAX no longer has: every swimmer step raised a TypeError.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import functools
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +39,10 @@ from cemrl_jax.rollout import SOLVER_LIMIT_BITS
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")
 PHYSICS = ("jax", "warp")  # MJX's implementations: its JAX code, or MuJoCo Warp
+LINESEARCHES = ("auto", "scan", "early_exit")  # how MJX's JAX solver runs its line search
+# linesearch="auto" runs early_exit on a GPU from this many line-search iterations on (measured
+# faster at Brax's XML value, 50; slower at 10 and at ant's 4: benchmarks/linesearch.py).
+EARLY_EXIT_GPU_LS_ITERATIONS = 50
 # Brax environments that reject some backends (their constructors raise on them).
 BACKEND_SUPPORT = {"swimmer": ("generalized",)}
 # Brax's own test environment is not a task.
@@ -169,6 +175,7 @@ def make_env(
     warp_worlds: int = 1,
     warp_contacts_per_world: int = 0,
     warp_graph_mode: str = "auto",
+    linesearch: str = "auto",
 ) -> Env:
     """The raw environment `name` (a toy environment ignores `backend` and the solver).
 
@@ -176,8 +183,15 @@ def make_env(
     (`sys.opt.iterations` / `sys.opt.ls_iterations`); 0 keeps what Brax loads. `physics="warp"`
     steps it through MuJoCo Warp (see `use_warp`), with room for `warp_worlds` parallel worlds,
     its kernels replayed as `warp_graph_mode` says (`cemrl_jax.config.WARP_GRAPH_MODES`).
+    `linesearch="scan"` leaves MJX's JAX line search as MJX runs it; `"early_exit"` runs it as a
+    while loop (see `use_early_exit_linesearch`), the same numbers; `"auto"` picks the one
+    measured faster (`early_exit_is_faster`); other physics ignore it.
     """
     check_env(name, backend, physics)
+    if linesearch not in LINESEARCHES:
+        raise ValueError(
+            f"linesearch={linesearch!r} is unknown; valid values: {', '.join(LINESEARCHES)}"
+        )
     if name in TOY_ENVS:
         return TOY_ENVS[name]()
     if backend != "mjx":
@@ -194,6 +208,11 @@ def make_env(
         env.sys = env.sys.tree_replace(options)
     if physics == "warp":
         use_warp(env, warp_worlds, warp_contacts_per_world, warp_graph_mode)
+    elif backend == "mjx" and (
+        linesearch == "early_exit"
+        or (linesearch == "auto" and early_exit_is_faster(int(env.sys.opt.ls_iterations)))
+    ):
+        use_early_exit_linesearch(env)
     return env
 
 
@@ -221,7 +240,86 @@ def env_from_config(config) -> Env:
         config.warp_worlds or play_worlds(config),
         config.warp_contacts_per_world,
         config.warp_graph_mode,
+        config.linesearch,
     )
+
+
+# --- MJX's line search, stopped once converged --------------------------------------------------
+
+
+def early_exit_is_faster(ls_iterations: int, platform: str | None = None) -> bool:
+    """Whether `linesearch="early_exit"` measured faster than MJX's scan on `platform` (JAX's
+    default backend if None): always on CPU; on a GPU from `EARLY_EXIT_GPU_LS_ITERATIONS`."""
+    platform = platform or jax.default_backend()
+    return platform == "cpu" or ls_iterations >= EARLY_EXIT_GPU_LS_ITERATIONS
+
+
+def _while_loop_early_exit(cond_fun, body_fun, init_val, max_iter: int):
+    """MJX's `solver._while_loop_scan` (`body_fun` applied while `cond_fun` holds, at most
+    `max_iter` times) as a `lax.while_loop`.
+
+    Unbatched, both stop at the same iteration. Under `vmap` they differ in cost only: MJX's scan
+    turns its `lax.cond` into a select, so every world computes all `max_iter` bodies (50 on
+    hopper, halfcheetah and walker2d) and keeps the converged ones' values; the batched while
+    loop keeps them the same way (a select per iteration) but ends once no world's condition
+    holds. The values are the same selects of the same bodies.
+    """
+
+    def cond(carry):
+        value, iteration = carry
+        return (iteration < max_iter) & cond_fun(value)
+
+    def body(carry):
+        value, iteration = carry
+        return body_fun(value), iteration + 1
+
+    return jax.lax.while_loop(cond, body, (init_val, jnp.asarray(0, jnp.int32)))[0]
+
+
+# MJX's solver reads `_while_loop_scan` as a module global when it is traced; the swap below
+# holds this lock so that two threads tracing at once cannot leave it swapped.
+_SOLVER_SWAP = threading.RLock()
+
+
+@contextlib.contextmanager
+def _early_exit_linesearch():
+    from mujoco.mjx._src import solver
+
+    with _SOLVER_SWAP:
+        saved = solver._while_loop_scan
+        solver._while_loop_scan = _while_loop_early_exit
+        try:
+            yield
+        finally:
+            solver._while_loop_scan = saved
+
+
+class EarlyExitLinesearchPipeline:
+    """Brax's MJX pipeline (`brax.mjx.pipeline`), its line search traced as
+    `_while_loop_early_exit`: the same states, fewer line-search bodies under `vmap`.
+
+    The swap lasts only while Brax's `init`/`step` are traced, so MJX stays as it was for any
+    other caller in the process.
+    """
+
+    def init(self, sys, q, qd, act=None, ctrl=None, unused_debug=False):
+        from brax.mjx import pipeline
+
+        with _early_exit_linesearch():
+            return pipeline.init(sys, q, qd, act, ctrl, unused_debug)
+
+    def step(self, sys, state, act, unused_debug=False):
+        from brax.mjx import pipeline
+
+        with _early_exit_linesearch():
+            return pipeline.step(sys, state, act, unused_debug)
+
+
+def use_early_exit_linesearch(env: Env) -> Env:
+    """Makes the Brax MJX environment `env` run its line search as `_while_loop_early_exit`
+    (in place; returns it)."""
+    env._pipeline = EarlyExitLinesearchPipeline()
+    return env
 
 
 # --- MuJoCo Warp -------------------------------------------------------------------------------

@@ -19,6 +19,7 @@ PHYSICS_OPTIONS = {
     "warp_worlds": 0,
     "warp_contacts_per_world": 0,
     "warp_graph_mode": "auto",
+    "linesearch": "auto",
 }
 WARP_OPTIONS = tuple(name for name in PHYSICS_OPTIONS if name.startswith("warp_"))
 
@@ -41,6 +42,12 @@ def useless_options(config: Config) -> list[str]:
                     f"{name}={getattr(config, name)} applies to physics=warp only "
                     f"(physics={config.physics})"
                 )
+    if config.env not in TOY_ENVS and (config.backend, config.physics) != ("mjx", "jax"):
+        if config.linesearch != PHYSICS_OPTIONS["linesearch"]:
+            problems.append(
+                f"linesearch={config.linesearch} applies to MJX's JAX physics only (backend=mjx "
+                f"physics=jax; here backend={config.backend} physics={config.physics})"
+            )
     if config.uses_critic and config.start_steps >= config.total_steps:
         problems.append(
             f"start_steps={config.start_steps:,} >= total_steps={config.total_steps:,}: "

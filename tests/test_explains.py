@@ -33,6 +33,11 @@ REPO = Path(__file__).resolve().parents[1]
         (dict(solver_iterations=5), "solver_iterations=5 does nothing for env=toy"),
         (dict(backend="generalized"), "backend=generalized does nothing for env=toy"),
         (dict(warp_graph_mode="none"), "warp_graph_mode=none does nothing for env=toy"),
+        (dict(linesearch="scan"), "linesearch=scan does nothing for env=toy"),
+        (
+            dict(env="hopper", backend="generalized", linesearch="early_exit"),
+            "linesearch=early_exit applies to MJX's JAX physics only",
+        ),
         (
             dict(env="hopper", warp_graph_mode="warp"),
             "warp_graph_mode=warp applies to physics=warp only (physics=jax)",

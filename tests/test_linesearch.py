@@ -1,0 +1,116 @@
+"""MJX's line search as an early-exit while loop (`linesearch="early_exit"`): the states of MJX's
+own scan (`linesearch="scan"`), bit for bit, with fewer line-search bodies under `vmap`;
+`linesearch="auto"` (the default) picks the one measured faster."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from mujoco.mjx._src import solver
+
+from cemrl_jax.config import Config
+from cemrl_jax.envs import (
+    EarlyExitLinesearchPipeline,
+    _while_loop_early_exit,
+    early_exit_is_faster,
+    make_env,
+)
+from cemrl_jax.rollout import rollout_batch
+
+
+def _newton_sqrt(target, max_iter):
+    """(value, iterations, done) of Newton's method for sqrt(target), stopped at a tolerance:
+    each element of a batch converges after its own number of iterations."""
+
+    def cond(state):
+        x, _ = state
+        return jnp.abs(x * x - target) > 1e-3 * target
+
+    def body(state):
+        x, n = state
+        return 0.5 * (x + target / x), n + 1
+
+    return cond, body, (jnp.asarray(target), jnp.asarray(0))
+
+
+@pytest.mark.parametrize("max_iter", [1, 3, 50])
+def test_the_early_exit_loop_returns_mjx_s_scan_values_batched_and_not(max_iter):
+    targets = jnp.asarray([1.0, 2.0, 10.0, 1e4, 1e8, 0.25])
+
+    def run(loop, target):
+        cond, body, init = _newton_sqrt(target, max_iter)
+        return loop(cond, body, init, max_iter)
+
+    want = jax.jit(jax.vmap(lambda t: run(solver._while_loop_scan, t)))(targets)
+    got = jax.jit(jax.vmap(lambda t: run(_while_loop_early_exit, t)))(targets)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g, w)
+    iterations = np.asarray(want[1])
+    assert iterations.max() <= max_iter
+    if max_iter == 50:  # the elements stop at different iterations, none at the limit
+        assert len(set(iterations.tolist())) > 2 and iterations.max() < max_iter
+    else:  # some stop at the limit, as MJX's scan does
+        assert (iterations == max_iter).any()
+    for target, iters in zip(targets, iterations, strict=True):  # unbatched: the same stop
+        assert int(jax.jit(lambda t: run(_while_loop_early_exit, t))(target)[1]) == iters
+
+
+@pytest.mark.slow
+def test_hopper_steps_bit_for_bit_as_with_mjx_s_line_search():
+    """Hopper (50 line-search iterations), 2 seeds x 3 worlds vmapped, 30 steps of random
+    linear policies: every transition equal to the last bit, and only early_exit's step
+    traces the early-exit loop; MJX's module is left as it was."""
+    original = solver._while_loop_scan
+    envs = {ls: make_env("hopper", "mjx", linesearch=ls) for ls in ("scan", "early_exit")}
+    obs_size = int(jax.eval_shape(envs["scan"].reset, jax.random.key(0)).obs.shape[-1])
+
+    def play(env):
+        def one_seed(key):
+            key_params, key_reset = jax.random.split(key)
+            params = 0.5 * jax.random.normal(key_params, (3, env.action_size, obs_size + 1))
+
+            def policy(p, obs):
+                return jnp.tanh(p @ jnp.concatenate([obs, jnp.ones(1)]))
+
+            return rollout_batch(jax.random.split(key_reset, 3), env, policy, params, 30)
+
+        return jax.jit(jax.vmap(one_seed))(jax.random.split(jax.random.key(1), 2))
+
+    want, got = play(envs["scan"]), play(envs["early_exit"])
+    for field in ("obs", "action", "reward", "next_obs", "done"):
+        np.testing.assert_array_equal(
+            getattr(got.transitions, field), getattr(want.transitions, field), err_msg=field
+        )
+    np.testing.assert_array_equal(got.episode_return, want.episode_return)
+    assert solver._while_loop_scan is original
+
+    def step_jaxpr(env):
+        state = jax.eval_shape(env.reset, jax.random.key(0))
+        return str(jax.make_jaxpr(env.step)(state, jnp.zeros(env.action_size)))
+
+    ls_iterations = int(envs["scan"].sys.opt.ls_iterations)
+    assert ls_iterations == 50  # hopper's XML
+    assert f"length={ls_iterations}" in step_jaxpr(envs["scan"])
+    assert f"length={ls_iterations}" not in step_jaxpr(envs["early_exit"])
+    assert solver._while_loop_scan is original
+
+
+def test_auto_picks_early_exit_where_it_measured_faster():
+    assert early_exit_is_faster(4, "cpu") and early_exit_is_faster(10, "cpu")
+    assert not early_exit_is_faster(4, "gpu") and not early_exit_is_faster(10, "gpu")
+    assert early_exit_is_faster(50, "gpu")
+    assert Config().linesearch == "auto"
+    pipelines = {ls: make_env("hopper", "mjx", linesearch=ls)._pipeline for ls in
+                 ("auto", "scan", "early_exit")}
+    assert isinstance(pipelines["early_exit"], EarlyExitLinesearchPipeline)
+    assert not isinstance(pipelines["scan"], EarlyExitLinesearchPipeline)  # Brax's own module
+    assert isinstance(pipelines["auto"], EarlyExitLinesearchPipeline)  # this is a CPU
+
+
+def test_an_unknown_linesearch_is_refused_before_anything_is_built():
+    with pytest.raises(ValueError, match="linesearch='fast' is unknown"):
+        Config(linesearch="fast")
+    with pytest.raises(ValueError, match="linesearch='fast' is unknown"):
+        make_env("toy", linesearch="fast")
