@@ -35,6 +35,20 @@ def block(tree):
     return jax.block_until_ready(tree)
 
 
+def random_steps(env, batch: int, steps: int, seed: int = 0):
+    """(jitted run, initial states): `run(states)` gives the states after `steps` vmapped
+    `env.step`s of `batch` worlds under uniform random actions in [-1, 1]."""
+    key = jax.random.key(seed)
+    states = jax.vmap(env.reset)(jax.random.split(key, batch))
+    actions = jax.random.uniform(key, (steps, batch, env.action_size), minval=-1, maxval=1)
+
+    @jax.jit
+    def run(states):
+        return jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), states, actions)[0]
+
+    return run, states
+
+
 def timed_compile(fn: Callable, *args) -> tuple[Callable, float]:
     """AOT-compiles `fn` (a jitted function) for `args`; returns (compiled, seconds)."""
     start = time.perf_counter()

@@ -19,36 +19,30 @@ from __future__ import annotations
 
 import argparse
 
-import jax
 import numpy as np
 
-from benchmarks.common import benchmark_parser, header, locked_call, median_time, table, write_json
+from benchmarks.common import (
+    benchmark_parser,
+    header,
+    locked_call,
+    median_time,
+    random_steps,
+    table,
+    write_json,
+)
 from cemrl_jax.envs import early_exit_is_faster, make_env
 
 TIMED = ("scan", "early_exit")
-
-
-def scan_of_steps(env, batch: int, steps: int):
-    """(jitted run, initial states): `steps` vmapped steps under uniform random actions."""
-    key = jax.random.key(0)
-    states = jax.vmap(env.reset)(jax.random.split(key, batch))
-    actions = jax.random.uniform(key, (steps, batch, env.action_size), minval=-1, maxval=1)
-
-    @jax.jit
-    def run(states):
-        return jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), states, actions)[0].obs
-
-    return run, states
 
 
 def rows_for(name: str, ls_iterations: int, batch: int, steps: int) -> list[dict]:
     rows, final = [], {}
     for linesearch in TIMED:
         env = make_env(name, "mjx", 0, ls_iterations, linesearch=linesearch)
-        run, states = scan_of_steps(env, batch, steps)
-        final[linesearch] = np.asarray(locked_call(run, states))
+        run, states = random_steps(env, batch, steps)
+        final[linesearch] = np.asarray(locked_call(run, states).obs)
         if linesearch == "scan":
-            repeat = float(np.abs(np.asarray(locked_call(run, states)) - final["scan"]).max())
+            repeat = float(np.abs(np.asarray(locked_call(run, states).obs) - final["scan"]).max())
         rows.append({
             "env": name,
             "ls_iterations": int(env.sys.opt.ls_iterations),

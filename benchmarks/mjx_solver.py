@@ -20,7 +20,15 @@ import argparse
 import jax
 import jax.numpy as jnp
 
-from benchmarks.common import benchmark_parser, header, locked_call, median_time, table, write_json
+from benchmarks.common import (
+    benchmark_parser,
+    header,
+    locked_call,
+    median_time,
+    random_steps,
+    table,
+    write_json,
+)
 from cemrl_jax.envs import make_env
 
 VARIANTS = {
@@ -76,13 +84,7 @@ def one_step_error(env, ref_env, visited) -> float:
 
 
 def visited_states(env, count: int = 256, steps: int = 50):
-    key = jax.random.key(3)
-    states = jax.vmap(env.reset)(jax.random.split(key, count))
-    actions = jax.random.uniform(key, (steps, count, env.action_size), minval=-1, maxval=1)
-    run = jax.jit(
-        lambda s: jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a), None), s, actions)[0]
-    )
-    return locked_call(run, states)
+    return locked_call(*random_steps(env, count, steps, seed=3))
 
 
 def make_parser() -> argparse.ArgumentParser:

@@ -48,8 +48,8 @@ class Config:
     solver_ls_iterations: int = 0  # line-search iterations per Newton iteration (opt.ls_iterations)
     # The line search of MJX's JAX solver: scan (MJX's own: under vmap every world computes all
     # ls_iterations iterations, the converged ones' results discarded) | early_exit (a while loop
-    # that ends once no world of the batch is still searching) | auto (early_exit where it
-    # measured faster: on CPU, and on a GPU when ls_iterations >= 50; scan elsewhere). The same
+    # that ends once no world of the batch is still searching) | auto (early_exit from 50
+    # line-search iterations, where it measured faster on every card; scan at fewer). The same
     # numbers, bit for bit on CPU (tests/test_linesearch.py); on a GPU early_exit's host round
     # trip per iteration costs more than the bodies it skips at ls_iterations 4 and 10
     # (benchmarks/linesearch.py).

@@ -40,9 +40,10 @@ from cemrl_jax.rollout import SOLVER_LIMIT_BITS
 BACKENDS = ("mjx", "generalized", "positional", "spring")
 PHYSICS = ("jax", "warp")  # MJX's implementations: its JAX code, or MuJoCo Warp
 LINESEARCHES = ("auto", "scan", "early_exit")  # how MJX's JAX solver runs its line search
-# linesearch="auto" runs early_exit on a GPU from this many line-search iterations on (measured
-# faster at Brax's XML value, 50; slower at 10 and at ant's 4: benchmarks/linesearch.py).
-EARLY_EXIT_GPU_LS_ITERATIONS = 50
+# linesearch="auto" runs early_exit from this many line-search iterations on: at Brax's XML value,
+# 50, it measured 1.2-2.3x faster on an H100 and on CPU for hopper, halfcheetah and walker2d; at 10
+# and at ant's 4, slower on the H100 and mixed on CPU (benchmarks/linesearch.py).
+EARLY_EXIT_LS_ITERATIONS = 50
 # Brax environments that reject some backends (their constructors raise on them).
 BACKEND_SUPPORT = {"swimmer": ("generalized",)}
 # Brax's own test environment is not a task.
@@ -247,11 +248,10 @@ def env_from_config(config) -> Env:
 # --- MJX's line search, stopped once converged --------------------------------------------------
 
 
-def early_exit_is_faster(ls_iterations: int, platform: str | None = None) -> bool:
-    """Whether `linesearch="early_exit"` measured faster than MJX's scan on `platform` (JAX's
-    default backend if None): always on CPU; on a GPU from `EARLY_EXIT_GPU_LS_ITERATIONS`."""
-    platform = platform or jax.default_backend()
-    return platform == "cpu" or ls_iterations >= EARLY_EXIT_GPU_LS_ITERATIONS
+def early_exit_is_faster(ls_iterations: int) -> bool:
+    """Whether `linesearch="early_exit"` measured faster than MJX's scan at `ls_iterations`
+    line-search iterations per Newton iteration, on every card measured."""
+    return ls_iterations >= EARLY_EXIT_LS_ITERATIONS
 
 
 def _while_loop_early_exit(cond_fun, body_fun, init_val, max_iter: int):

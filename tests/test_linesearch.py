@@ -98,15 +98,17 @@ def test_hopper_steps_bit_for_bit_as_with_mjx_s_line_search():
 
 
 def test_auto_picks_early_exit_where_it_measured_faster():
-    assert early_exit_is_faster(4, "cpu") and early_exit_is_faster(10, "cpu")
-    assert not early_exit_is_faster(4, "gpu") and not early_exit_is_faster(10, "gpu")
-    assert early_exit_is_faster(50, "gpu")
+    assert not early_exit_is_faster(4) and not early_exit_is_faster(10)
+    assert early_exit_is_faster(50)
     assert Config().linesearch == "auto"
-    pipelines = {ls: make_env("hopper", "mjx", linesearch=ls)._pipeline for ls in
-                 ("auto", "scan", "early_exit")}
-    assert isinstance(pipelines["early_exit"], EarlyExitLinesearchPipeline)
-    assert not isinstance(pipelines["scan"], EarlyExitLinesearchPipeline)  # Brax's own module
-    assert isinstance(pipelines["auto"], EarlyExitLinesearchPipeline)  # this is a CPU
+
+    def pipeline(linesearch, ls_iterations=0):
+        return make_env("hopper", "mjx", 0, ls_iterations, linesearch=linesearch)._pipeline
+
+    assert isinstance(pipeline("early_exit", 10), EarlyExitLinesearchPipeline)
+    assert not isinstance(pipeline("scan"), EarlyExitLinesearchPipeline)  # Brax's own module
+    assert isinstance(pipeline("auto"), EarlyExitLinesearchPipeline)  # hopper's XML: 50
+    assert not isinstance(pipeline("auto", 10), EarlyExitLinesearchPipeline)
 
 
 def test_an_unknown_linesearch_is_refused_before_anything_is_built():
