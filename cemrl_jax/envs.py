@@ -276,30 +276,46 @@ def _while_loop_early_exit(cond_fun, body_fun, init_val, max_iter: int):
     return jax.lax.while_loop(cond, body, (init_val, jnp.asarray(0, jnp.int32)))[0]
 
 
-# MJX's solver reads `_while_loop_scan` as a module global when it is traced; the swap below
-# holds this lock so that two threads tracing at once cannot leave it swapped.
-_SOLVER_SWAP = threading.RLock()
+# Whether this thread is tracing an early-exit pipeline's init/step (`_early_exit_linesearch`).
+_TRACING_EARLY_EXIT = threading.local()
+
+
+@functools.cache
+def _dispatch_mjx_line_search() -> None:
+    """Puts a dispatcher in place of MJX's `solver._while_loop_scan` (a module global its solver
+    reads when traced): the early-exit loop while this thread traces an early-exit pipeline,
+    MJX's own scan for every other trace and thread. Once per process."""
+    from mujoco.mjx._src import solver
+
+    mjx_loop = solver._while_loop_scan
+
+    def while_loop(cond_fun, body_fun, init_val, max_iter: int):
+        early_exit = getattr(_TRACING_EARLY_EXIT, "on", False)
+        loop = _while_loop_early_exit if early_exit else mjx_loop
+        return loop(cond_fun, body_fun, init_val, max_iter)
+
+    solver._while_loop_scan = while_loop
 
 
 @contextlib.contextmanager
 def _early_exit_linesearch():
-    from mujoco.mjx._src import solver
-
-    with _SOLVER_SWAP:
-        saved = solver._while_loop_scan
-        solver._while_loop_scan = _while_loop_early_exit
-        try:
-            yield
-        finally:
-            solver._while_loop_scan = saved
+    """Within: MJX's line search, traced by this thread, is the early-exit loop."""
+    _dispatch_mjx_line_search()
+    outer = getattr(_TRACING_EARLY_EXIT, "on", False)
+    _TRACING_EARLY_EXIT.on = True
+    try:
+        yield
+    finally:
+        _TRACING_EARLY_EXIT.on = outer
 
 
 class EarlyExitLinesearchPipeline:
     """Brax's MJX pipeline (`brax.mjx.pipeline`), its line search traced as
     `_while_loop_early_exit`: the same states, fewer line-search bodies under `vmap`.
 
-    The swap lasts only while Brax's `init`/`step` are traced, so MJX stays as it was for any
-    other caller in the process.
+    Only the traces of Brax's `init`/`step` made here see the loop: any other MJX caller, in
+    this thread or another, traces MJX's scan. The loop is a `lax.while_loop`, which reverse-mode
+    autodiff cannot go through (MJX's scan can); nothing here differentiates the physics.
     """
 
     def init(self, sys, q, qd, act=None, ctrl=None, unused_debug=False):

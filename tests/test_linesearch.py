@@ -4,6 +4,8 @@ own scan (`linesearch="scan"`), bit for bit, with fewer line-search bodies under
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,11 +15,16 @@ from mujoco.mjx._src import solver
 from cemrl_jax.config import Config
 from cemrl_jax.envs import (
     EarlyExitLinesearchPipeline,
+    _early_exit_linesearch,
     _while_loop_early_exit,
     early_exit_is_faster,
     make_env,
 )
 from cemrl_jax.rollout import rollout_batch
+
+# MJX's own loop, as imported (cemrl_jax.envs later puts a dispatcher in its place).
+MJX_SCAN = solver._while_loop_scan
+assert MJX_SCAN is not _while_loop_early_exit
 
 
 def _newton_sqrt(target, max_iter):
@@ -43,7 +50,7 @@ def test_the_early_exit_loop_returns_mjx_s_scan_values_batched_and_not(max_iter)
         cond, body, init = _newton_sqrt(target, max_iter)
         return loop(cond, body, init, max_iter)
 
-    want = jax.jit(jax.vmap(lambda t: run(solver._while_loop_scan, t)))(targets)
+    want = jax.jit(jax.vmap(lambda t: run(MJX_SCAN, t)))(targets)
     got = jax.jit(jax.vmap(lambda t: run(_while_loop_early_exit, t)))(targets)
     for g, w in zip(got, want, strict=True):
         np.testing.assert_array_equal(g, w)
@@ -57,12 +64,46 @@ def test_the_early_exit_loop_returns_mjx_s_scan_values_batched_and_not(max_iter)
         assert int(jax.jit(lambda t: run(_while_loop_early_exit, t))(target)[1]) == iters
 
 
+def _bodies_run(loop, max_iter=50):
+    """How many loop bodies a vmapped batch of 3 counters (stopping at 3) computes, per world."""
+    calls = []
+
+    def body(x):
+        jax.debug.callback(lambda _: calls.append(1), x)
+        return x + 1
+
+    values = jax.jit(jax.vmap(lambda x0: loop(lambda x: x < 3, body, x0, max_iter)))(
+        jnp.asarray([0, 1, 2])
+    )
+    np.testing.assert_array_equal(values, [3, 3, 3])
+    return len(calls) // 3
+
+
+def test_the_batched_loop_stops_when_no_world_is_still_searching():
+    assert _bodies_run(MJX_SCAN) == 50  # every world computes every body
+    assert _bodies_run(_while_loop_early_exit) == 3  # until the last world stops
+
+
+def test_the_swap_reaches_only_this_thread_s_traces_inside_it():
+    def bodies_in_mjx_solver():
+        return _bodies_run(lambda *args: solver._while_loop_scan(*args))
+
+    assert bodies_in_mjx_solver() == 50
+    with _early_exit_linesearch():
+        assert bodies_in_mjx_solver() == 3
+        with ThreadPoolExecutor(1) as other:  # another thread tracing meanwhile: MJX's scan
+            assert other.submit(bodies_in_mjx_solver).result() == 50
+        with _early_exit_linesearch():  # nested: still on, and still on after
+            assert bodies_in_mjx_solver() == 3
+        assert bodies_in_mjx_solver() == 3
+    assert bodies_in_mjx_solver() == 50
+
+
 @pytest.mark.slow
 def test_hopper_steps_bit_for_bit_as_with_mjx_s_line_search():
     """Hopper (50 line-search iterations), 2 seeds x 3 worlds vmapped, 30 steps of random
     linear policies: every transition equal to the last bit, and only early_exit's step
-    traces the early-exit loop; MJX's module is left as it was."""
-    original = solver._while_loop_scan
+    traces the early-exit loop."""
     envs = {ls: make_env("hopper", "mjx", linesearch=ls) for ls in ("scan", "early_exit")}
     obs_size = int(jax.eval_shape(envs["scan"].reset, jax.random.key(0)).obs.shape[-1])
 
@@ -84,7 +125,6 @@ def test_hopper_steps_bit_for_bit_as_with_mjx_s_line_search():
             getattr(got.transitions, field), getattr(want.transitions, field), err_msg=field
         )
     np.testing.assert_array_equal(got.episode_return, want.episode_return)
-    assert solver._while_loop_scan is original
 
     def step_jaxpr(env):
         state = jax.eval_shape(env.reset, jax.random.key(0))
@@ -94,7 +134,7 @@ def test_hopper_steps_bit_for_bit_as_with_mjx_s_line_search():
     assert ls_iterations == 50  # hopper's XML
     assert f"length={ls_iterations}" in step_jaxpr(envs["scan"])
     assert f"length={ls_iterations}" not in step_jaxpr(envs["early_exit"])
-    assert solver._while_loop_scan is original
+    assert f"length={ls_iterations}" in step_jaxpr(envs["scan"])  # after it, as before
 
 
 def test_auto_picks_early_exit_where_it_measured_faster():
