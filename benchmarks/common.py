@@ -39,7 +39,7 @@ def random_steps(env, batch: int, steps: int, seed: int = 0):
     """(jitted run, initial states): `run(states)` gives the states after `steps` vmapped
     `env.step`s of `batch` worlds under uniform random actions in [-1, 1]."""
     key = jax.random.key(seed)
-    states = jax.vmap(env.reset)(jax.random.split(key, batch))
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(key, batch))  # not op by op
     actions = jax.random.uniform(key, (steps, batch, env.action_size), minval=-1, maxval=1)
 
     @jax.jit

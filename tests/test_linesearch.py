@@ -20,7 +20,6 @@ from cemrl_jax.envs import (
     early_exit_is_faster,
     make_env,
 )
-from cemrl_jax.rollout import rollout_batch
 
 # MJX's own loop, as imported (cemrl_jax.envs later puts a dispatcher in its place).
 MJX_SCAN = solver._while_loop_scan
@@ -101,30 +100,29 @@ def test_the_swap_reaches_only_this_thread_s_traces_inside_it():
 
 @pytest.mark.slow
 def test_hopper_steps_bit_for_bit_as_with_mjx_s_line_search():
-    """Hopper (50 line-search iterations), 2 seeds x 3 worlds vmapped, 30 steps of random
-    linear policies: every transition equal to the last bit, and only early_exit's step
-    traces the early-exit loop."""
+    """Hopper (50 line-search iterations), 2 seeds x 3 worlds vmapped as in training, 30 steps
+    of random actions: every step's observation, reward, done and velocities equal to the last
+    bit, and only early_exit's step traces the early-exit loop."""
     envs = {ls: make_env("hopper", "mjx", linesearch=ls) for ls in ("scan", "early_exit")}
-    obs_size = int(jax.eval_shape(envs["scan"].reset, jax.random.key(0)).obs.shape[-1])
 
-    def play(env):
-        def one_seed(key):
-            key_params, key_reset = jax.random.split(key)
-            params = 0.5 * jax.random.normal(key_params, (3, env.action_size, obs_size + 1))
+    def trajectory(env):
+        keys = jax.random.split(jax.random.key(1), (2, 3))  # [seeds, worlds]
+        actions = jax.random.uniform(jax.random.key(2), (30, 2, 3, env.action_size), minval=-1)
+        batched = jax.vmap(jax.vmap(env.step))
 
-            def policy(p, obs):
-                return jnp.tanh(p @ jnp.concatenate([obs, jnp.ones(1)]))
+        def step(states, action):
+            states = batched(states, action)
+            return states, (states.obs, states.reward, states.done, states.pipeline_state.qvel)
 
-            return rollout_batch(jax.random.split(key_reset, 3), env, policy, params, 30)
+        def run(keys):
+            return jax.lax.scan(step, jax.vmap(jax.vmap(env.reset))(keys), actions)[1]
 
-        return jax.jit(jax.vmap(one_seed))(jax.random.split(jax.random.key(1), 2))
+        return jax.jit(run)(keys)
 
-    want, got = play(envs["scan"]), play(envs["early_exit"])
-    for field in ("obs", "action", "reward", "next_obs", "done"):
-        np.testing.assert_array_equal(
-            getattr(got.transitions, field), getattr(want.transitions, field), err_msg=field
-        )
-    np.testing.assert_array_equal(got.episode_return, want.episode_return)
+    want, got = trajectory(envs["scan"]), trajectory(envs["early_exit"])
+    for name, g, w in zip(("obs", "reward", "done", "qvel"), got, want, strict=True):
+        np.testing.assert_array_equal(g, w, err_msg=name)
+    assert np.asarray(want[2]).any() and not np.asarray(want[2]).all()  # some worlds fell
 
     def step_jaxpr(env):
         state = jax.eval_shape(env.reset, jax.random.key(0))
