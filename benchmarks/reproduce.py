@@ -105,6 +105,14 @@ PAPER_VERDICTS = {
 }
 # Changes the paper gives in its text only (Appendix F, of CEM on swimmer).
 PAPER_CHANGES = {"cem+relu": {"swimmer": -0.60}}
+# Where a Brax task is known to differ from the Gym task the paper ran, in a way that moves its
+# scores: the claims section says so beside that environment's orderings.
+TASK_DIFFERENCES = {
+    "ant": "Brax's ant lets only its feet touch the floor (Gym's: every geom), so a sagging "
+           "ant's torso sinks through it and ends the episode; of CEM's first population 4 of 36 "
+           "samples stay up for 1000 steps on Brax, 24 of 36 on Gym's Ant-v2 observations "
+           "(`python -m benchmarks.ant_contacts`; benchmarks/RESULTS.md, 2026-12-22 (e))",
+}
 # Pourchot & Sigaud (ICLR 2019), Tables 1 and 2: (mean, "Var." as printed, median), 10 seeds,
 # 1M steps, Gym MuJoCo v2.
 PAPER = {
@@ -562,7 +570,8 @@ def report(results: dict, figures: list[str], ablation_figures: dict | None = No
             out.append(f"| {env} | " + " | ".join(cells) + " |")
     out += ["", "## The paper's claims, per environment", ""]
     for env in ENVS:
-        out.append(f"- **{env}**: " + "; ".join(orderings(results, env)))
+        known = [f"Brax against Gym: {TASK_DIFFERENCES[env]}"] if env in TASK_DIFFERENCES else []
+        out.append(f"- **{env}**: " + "; ".join([*orderings(results, env), *known]))
     out += ["", "## The ablations, per environment", "",
             "The change of the mean final score against the same algorithm without the "
             "ablation. The paper concludes: "

@@ -168,6 +168,8 @@ def test_the_report_puts_the_paper_beside_ours_and_judges_the_claims(tmp_path):
     section = text[text.index("## The paper's claims"):text.index("## The ablations")]
     claims = {line.split("**")[1]: line for line in section.splitlines() if line.startswith("- **")}
     assert "CEM-TD3 >= TD3: holds (3100 vs 3000;" in claims["hopper"]
+    assert "Brax against Gym: Brax's ant lets only its feet touch the floor" in claims["ant"]
+    assert "Brax against Gym" not in claims["hopper"]
     assert "CEM-TD3's spread <= TD3's" in claims["hopper"]
     assert "CEM-TD3 >> CEM (x1.5): holds" in claims["hopper"]
     assert "CEM-TD3 >= TD3: does not hold (1000 vs 2000;" in claims["ant"]
