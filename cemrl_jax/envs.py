@@ -35,11 +35,11 @@ import numpy as np
 from brax import envs as brax_envs
 from brax.envs.base import Env, State
 
+from cemrl_jax.config import LINESEARCHES  # how MJX's JAX solver runs its line search
 from cemrl_jax.rollout import SOLVER_LIMIT_BITS
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")
 PHYSICS = ("jax", "warp")  # MJX's implementations: its JAX code, or MuJoCo Warp
-LINESEARCHES = ("auto", "scan", "early_exit")  # how MJX's JAX solver runs its line search
 # linesearch="auto" runs early_exit from this many line-search iterations on: at Brax's XML value,
 # 50, it measured 1.2-2.3x faster on an H100 and on CPU for hopper, halfcheetah and walker2d; at 10
 # and at ant's 4, slower on the H100 and mixed on CPU (benchmarks/linesearch.py).
