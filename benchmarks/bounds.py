@@ -8,13 +8,19 @@ JAX's default matmul precision may use for float32 on such a card), and bytes at
 bandwidth. The bytes are counted on the backend that compiled the step: on a CPU XLA fuses less
 than on a GPU, so they are an upper bound on the traffic of a GPU step. A phase's bound is a
 step's times its steps per generation (10,000 critic steps, 10,000 actor steps, 1000 physics
-steps for a 1000-step task). The kernel count is the number of fusions and library calls in the
-optimised program: on a GPU each is a launch; on a CPU it is only a proxy.
+steps for a 1000-step task). The kernel count is the number of fusions, dots and library calls one
+step executes in the optimised program (`launches`): a while loop's body and condition count once
+per iteration of its known trip count (Brax's substeps, MJX's line-search scan, a fori_loop), a
+conditional its largest branch. On a GPU each is a launch; on a CPU it is only a proxy. A while
+loop without a known trip count (MJX's Newton loop where the XML allows several iterations) is
+counted once and marks the count as a lower bound (`kernels_exact`).
 
     python -m benchmarks.bounds --envs ant --seeds 1,10 --card h100
 
-XLA counts a while loop's body once (MJX's solver loop: ant runs one Newton iteration by design,
-so its count is exact there). The card's peaks are the vendor's dense numbers.
+XLA's cost analysis (the FLOPs and bytes) counts a loop's body once: the physics step's FLOPs and
+bytes are those of one substep, a lower bound, and far from the step's time either way (a CPU
+also draws random numbers in 5-round loops, which carry no matmul work). The card's peaks are
+the vendor's dense numbers.
 """
 
 from __future__ import annotations
@@ -51,11 +57,68 @@ def cost(fn, *args) -> dict:
     analysis = compiled.cost_analysis()
     if isinstance(analysis, list):  # older jax: one dict per program
         analysis = analysis[0]
-    text = compiled.as_text()
-    entry = text[text.find("ENTRY"):]
-    kernels = len(re.findall(r"= \S+ (?:fusion|custom-call|dot|convolution)\(", entry))
+    kernels, exact = launches(compiled.as_text())
     return {"flops": float(analysis.get("flops", 0.0)),
-            "bytes": float(analysis.get("bytes accessed", 0.0)), "kernels": kernels}
+            "bytes": float(analysis.get("bytes accessed", 0.0)), "kernels": kernels,
+            "kernels_exact": exact}
+
+
+_COMPUTATION = re.compile(r"^(ENTRY )?%?([\w.\-]+) \(.*\{$")
+_KERNEL = re.compile(r"= \S+ (?:fusion|custom-call|dot|convolution)\(")
+_WHILE = re.compile(r" while\(.*condition=%?([\w.\-]+), body=%?([\w.\-]+)")
+_TRIP = re.compile(r'"known_trip_count":\{"n":"(\d+)"\}')
+_BRANCHES = re.compile(r" conditional\(.*branch_computations=\{([^}]*)\}")
+_CALL = re.compile(r" call\(.*to_apply=%?([\w.\-]+)")
+
+
+def launches(hlo_text: str) -> tuple[int, bool]:
+    """(kernels, exact): the kernels one execution of an optimised HLO module (`as_text()` of a
+    compiled program) runs, from its entry: each fusion, dot, convolution and custom call once; a
+    while loop's condition and body once per iteration of its known trip count (plus the final
+    condition); a conditional's largest branch; a call its callee. Fused computations are one
+    kernel each and are not entered. `exact` is False when some while loop has no known trip
+    count (its body and condition are then counted once) or a conditional's branches differ."""
+    bodies: dict[str, list[str]] = {}
+    entry, name = None, None
+    for line in hlo_text.splitlines():
+        if name is None:
+            match = _COMPUTATION.match(line)
+            if match:
+                name = match.group(2)
+                bodies[name] = []
+                entry = name if match.group(1) else entry
+        elif line == "}":
+            name = None
+        else:
+            bodies[name].append(line)
+    if entry is None:
+        raise ValueError("no ENTRY computation in this HLO text")
+    memo: dict[str, tuple[int, bool]] = {}
+
+    def count(computation: str) -> tuple[int, bool]:
+        if computation in memo:
+            return memo[computation]
+        total, exact = 0, True
+        for line in bodies[computation]:
+            if _KERNEL.search(line):
+                total += 1
+            elif match := _WHILE.search(line):
+                (cond, cond_exact), (body, body_exact) = map(count, match.groups())
+                trip = _TRIP.search(line)
+                n = int(trip.group(1)) if trip else 1
+                total += n * (cond + body) + (cond if trip else 0)
+                exact = exact and cond_exact and body_exact and trip is not None
+            elif match := _BRANCHES.search(line):
+                branches = [count(b.strip().lstrip("%")) for b in match.group(1).split(",")]
+                total += max(k for k, _ in branches)
+                exact = exact and all(e for _, e in branches) and len({k for k, _ in branches}) == 1
+            elif match := _CALL.search(line):
+                k, e = count(match.group(1))
+                total, exact = total + k, exact and e
+        memo[computation] = (total, exact)
+        return total, exact
+
+    return count(entry)
 
 
 def learner_steps(config: Config, obs_size: int, action_size: int, num_seeds: int):
@@ -123,7 +186,8 @@ def rows_for(config: Config, seeds: int, card) -> list[dict]:
         rows.append({
             "env": config.env, "seeds": seeds, "phase": phase,
             "MFLOP/step": round(c["flops"] / 1e6, 2), "MB/step": round(c["bytes"] / 1e6, 3),
-            "kernels": c["kernels"], "fp32_us": round(fp32 * 1e6, 3),
+            "kernels": c["kernels"] if c["kernels_exact"] else f">={c['kernels']}",
+            "fp32_us": round(fp32 * 1e6, 3),
             "tf32_us": round(tf32 * 1e6, 3), "traffic_us": round(traffic * 1e6, 3),
             "steps/gen": steps, "fp32_s/gen": round(fp32 * steps, 4), "card": name,
         })

@@ -289,6 +289,87 @@ def test_bounds_count_the_critic_steps_matmul_work():
     assert critic["tf32_us"] < critic["fp32_us"] and critic["kernels"] > 0
 
 
+SYNTHETIC_HLO = """HloModule m
+
+%fused (p: f32[2]) -> f32[2] {
+  ROOT %t = f32[2]{0} tanh(%p)
+}
+
+%body (a: (s32[], f32[2])) -> (s32[], f32[2]) {
+  %f1 = f32[2]{0} fusion(%x), kind=kLoop, calls=%fused
+  %f2 = f32[2]{0} fusion(%f1), kind=kLoop, calls=%fused
+  %d = f32[2]{0} dot(%f1, %f2), lhs_contracting_dims={0}
+}
+
+%c (a: (s32[], f32[2])) -> pred[] {
+  ROOT %c = pred[] fusion(%x), kind=kLoop, calls=%fused
+}
+
+%inner (a: (s32[], f32[2])) -> (s32[], f32[2]) {
+  %g = f32[2]{0} custom-call(%x), custom_call_target="__cublas$gemm"
+}
+
+%outer (a: (s32[], f32[2])) -> (s32[], f32[2]) {
+  %h = f32[2]{0} fusion(%x), kind=kLoop, calls=%fused
+  %w = (s32[]) while(%t), condition=%c, body=%inner, backend_config={"known_trip_count":{"n":"4"}}
+}
+
+%branch_small (a: f32[2]) -> f32[2] {
+  ROOT %s = f32[2]{0} fusion(%a), kind=kLoop, calls=%fused
+}
+
+%branch_large (a: f32[2]) -> f32[2] {
+  %l1 = f32[2]{0} fusion(%a), kind=kLoop, calls=%fused
+  %l2 = f32[2]{0} fusion(%l1), kind=kLoop, calls=%fused
+  ROOT %l3 = f32[2]{0} fusion(%l2), kind=kLoop, calls=%fused
+}
+
+%callee (a: f32[2]) -> f32[2] {
+  ROOT %k = f32[2]{0} convolution(%a, %a)
+}
+
+ENTRY %main (x: f32[2]) -> f32[2] {
+  %e = f32[2]{0} fusion(%x), kind=kLoop, calls=%fused
+  %w1 = (s32[]) while(%t), condition=%c, body=%body, backend_config={"known_trip_count":{"n":"5"}}
+  %w2 = (s32[]) while(%t), condition=%c, body=%outer, backend_config={"known_trip_count":{"n":"3"}}
+  %b = f32[2]{0} conditional(%p, %x, %x), branch_computations={%branch_small, %branch_large}
+  ROOT %r = f32[2]{0} call(%x), to_apply=%callee
+}
+"""
+
+
+def test_launches_count_each_loop_body_once_per_iteration():
+    """benchmarks.bounds.launches on a hand-written module: 1 (entry) + 5 x (1 + 3) + 1 (loop
+    w1 and its final condition) + 3 x (1 + 1 + 4 x (1 + 1) + 1) + 1 (w2, with a loop inside)
+    + 3 (the larger branch) + 1 (the call) = 60, fused computations never entered; inexact,
+    since the branches differ. On a compiled program, a fori_loop of 7 iterations counts 4
+    bodies more than one of 3, and a data-dependent while loop makes the count inexact."""
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks.bounds import launches
+
+    assert launches(SYNTHETIC_HLO) == (60, False)
+    equal_branches = SYNTHETIC_HLO.replace("%branch_small, %branch_large",
+                                           "%branch_large, %branch_large")
+    assert launches(equal_branches) == (60, True)
+
+    w = jnp.full((8, 8), 0.1)
+
+    def compiled(fn):
+        return jax.jit(fn).lower(jnp.ones((4, 8))).compile().as_text()
+
+    def loop(n):
+        return lambda x: jax.lax.fori_loop(0, n, lambda i, x: jnp.tanh(x @ w) + i, x)
+
+    (k3, exact3), (k7, exact7) = launches(compiled(loop(3))), launches(compiled(loop(7)))
+    assert exact3 and exact7 and k7 > k3 and (k7 - k3) % 4 == 0, (k3, k7)
+    per_iteration = (k7 - k3) // 4
+    assert k3 >= 3 * per_iteration >= 3
+    until = lambda x: jax.lax.while_loop(lambda c: c.sum() < 100.0, lambda c: c @ w + 1.0, x)  # noqa: E731
+    assert launches(compiled(until))[1] is False
+
+
 def test_run_profile_recovers_the_costs_a_run_was_made_of(tmp_path):
     """Calls timed as a * play + b * actor + c, two seeds vmapped (each call as long as its
     longest seed) and a final evaluation in the last call: the fit gives back a, b and c, the
