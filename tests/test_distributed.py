@@ -227,7 +227,8 @@ def test_the_cli_as_two_processes_resumed_equals_one_process_bit_for_bit(tmp_pat
     through: process 0's metrics.csv equals it, bit for bit; only process 0 writes the run."""
     from conftest import metrics_without_wall_time
 
-    common = [*CLI_TINY_ARGS, "tensorboard=false", "compile_cache=null", "retire_seeds=false"]
+    cache = f"compile_cache={tmp_path / 'cache'}"  # the resumed processes reuse the programs
+    common = [*CLI_TINY_ARGS, "tensorboard=false", cache, "retire_seeds=false"]
     dirs = [tmp_path / f"process{i}" for i in range(2)]
     run_processes(lambda i: [*common, "total_steps=1500", f"hydra.run.dir={dirs[i]}"])
     assert (dirs[0] / "checkpoints").is_dir() and (dirs[0] / "policy").is_dir()
