@@ -104,7 +104,10 @@ def test_the_lock_is_reentrant_in_one_process_and_released_by_close(tmp_path):
 
 SLOW_RUN = textwrap.dedent(
     """
-    import logging, sys, time
+    import logging, signal, sys, time
+    # Ctrl-C as at a terminal, even when the suite runs as a background job, whose processes
+    # start with SIGINT ignored (the runner then stays deaf to it, as it should).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     import jax, jax.numpy as jnp
     from cemrl_jax import Config
     from cemrl_jax.envs import TOY_ENVS, PointEnv
