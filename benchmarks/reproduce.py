@@ -100,7 +100,10 @@ PAPER_VERDICTS = {
     "cem_td3+im": "importance mixing has a limited impact on CEM-TD3",
     "cem_td3+an": "no conclusive evidence that action noise improves CEM-TD3",
     "cem_td3+relu": "tanh often gives significantly stronger performance than ReLU",
-    "cem+im": "importance mixing brings CEM some instability and no clear gain",
+    "cem+im": (
+        "importance mixing brings CEM some minor instability and no clear gain, and lowers its "
+        "performance on halfcheetah, swimmer and walker2d"
+    ),
     "cem+relu": "a ReLU actor costs CEM 60% on swimmer",
 }
 # Changes the paper gives in its text only (Appendix F, of CEM on swimmer).
