@@ -3,7 +3,9 @@
 XLA's CPU backend spends most of a test's time compiling. Unless XLA_FLAGS already chooses an
 optimisation level, the suite compiles with `--xla_backend_optimization_level=1`, about twice as
 fast to compile as the default and still quick to run; every comparison a test makes is between
-computations compiled under the same flags.
+computations compiled under the same flags. One persistent compilation cache serves the whole
+session (JAX_COMPILATION_CACHE_DIR, unless it is set already), so that a program that several
+tests build compiles once.
 
 Two test-only toy environments are registered next to `toy`, `toy_terminating` and `toy_nan`:
 `toy_first_step` (every episode ends at its first step), `toy_edge` (about 30% of episodes end
@@ -14,11 +16,23 @@ from __future__ import annotations
 
 import csv
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 _OPT_FLAG = "--xla_backend_optimization_level"
 if _OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):  # must precede the first JAX computation
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_OPT_FLAG}=1".strip()
+
+# One persistent compilation cache for the whole session: made here in the process that starts
+# the session, before pytest-xdist starts its workers, so they and every process a test starts
+# inherit it. Most tests train the same few tiny configurations, so a program compiled once
+# serves them all (a run whose `compile_cache` names a directory uses that one instead).
+_CACHE_VAR = "JAX_COMPILATION_CACHE_DIR"
+_OWN_CACHE = None
+if _CACHE_VAR not in os.environ:
+    _OWN_CACHE = os.environ[_CACHE_VAR] = tempfile.mkdtemp(prefix="cemrl-test-xla-")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -91,6 +105,11 @@ def compose(*overrides: str) -> Config:
     with initialize_config_dir(config_dir=str(cli.CONF_DIR), version_base="1.3"):
         cfg = hydra_compose(config_name="config", overrides=list(overrides))
     return cli.build(OmegaConf.to_container(cfg, resolve=True), list(overrides))[0]
+
+
+def pytest_sessionfinish(session):
+    if _OWN_CACHE:  # the process that made the session's cache (not an xdist worker)
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
