@@ -163,10 +163,11 @@ def test_bad_device_counts_are_refused_in_one_line_before_compiling(tmp_path):
 def test_the_cli_on_2_devices_equals_1_device_to_float_rounding(tmp_path):
     """`devices=2 num_seeds=2` (one seed a device; after the first seed retires, `retire_saving=0`,
     the other runs alone on one device), and `pop_devices=2` (each population split over both),
-    against `devices=1` (both seeds to the end, `retire_seeds=false`, which changes no number:
-    test_retire.py): the same rows and counters; the floats of the first CLOSE_GENERATIONS
-    generations within 1e-4 (the driver compiled for several devices rounds the gradients' sums
-    differently on CPU, and training then amplifies the difference)."""
+    against `devices=1` (both seeds in the batch to the end, `retire_seeds=false`: a compile
+    less; retiring changes only last bits, test_retire.py): the same rows and counters; the
+    floats of the first CLOSE_GENERATIONS generations within 1e-4 (the driver compiled for
+    several devices rounds the gradients' sums differently on CPU, and training then amplifies
+    the difference)."""
     from conftest import metrics_without_wall_time
 
     runs = {}
