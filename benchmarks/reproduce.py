@@ -480,6 +480,16 @@ def _change(new: float, base: float) -> str:
     return f"{(new - base) / abs(base):+.1%}" if base else "n/a"
 
 
+def _our_change(ours: dict, base: dict, base_name: str) -> str:
+    """Our mean against the base run's: relative, unless the base's mean is within one standard
+    deviation of 0 over its seeds (a percentage of it would be noise), then the difference."""
+    new, old = ours["mean"], base["mean"]
+    if abs(old) <= (base.get("std") or 0.0):
+        note = f", a difference: {base_name}'s mean is within one std of 0"
+        return f"{new - old:+.0f} ({new:.0f} vs {old:.0f}{note}"
+    return f"{_change(new, old)} ({new:.0f} vs {old:.0f}"
+
+
 def ablations(results: dict, env: str) -> list[str]:
     """Each ablation of `env` against its base algorithm: the relative change of the mean
     final score, ours beside the paper's (where the paper prints one)."""
@@ -497,8 +507,7 @@ def ablations(results: dict, env: str) -> list[str]:
             paper = "paper: curves only"
         ours, theirs = results.get((env, name)), results.get((env, base))
         if ours and theirs and ours.get("mean") is not None and theirs.get("mean") is not None:
-            value = (f"{_change(ours['mean'], theirs['mean'])} "
-                     f"({ours['mean']:.0f} vs {theirs['mean']:.0f}; {paper})")
+            value = f"{_our_change(ours, theirs, NAMES[base])}; {paper})"
         else:
             value = f"pending ({paper})"
         lines.append(f"{NAMES[name]} vs {NAMES[base]}: {value}")

@@ -209,6 +209,8 @@ def test_the_ablation_tables_and_changes_beside_the_paper(tmp_path):
         ("hopper", "cem_td3+im"): _result("hopper", "cem_td3", [3300, 3300]),
         ("swimmer", "cem"): _result("swimmer", "cem", [300, 300]),
         ("swimmer", "cem+relu"): _result("swimmer", "cem", [150, 150]),
+        ("ant", "cem"): _result("ant", "cem", [-60, 70]),  # mean 5, std 65: near 0
+        ("ant", "cem+im"): _result("ant", "cem", [10, 50]),
     }
     text = reproduce.report(results, figures=[], ablation_figures={
         "importance_mixing": ["results/figures/importance_mixing/hopper.png"]})
@@ -229,6 +231,9 @@ def test_the_ablation_tables_and_changes_beside_the_paper(tmp_path):
     assert "CEM, ReLU actor vs CEM: -50.0% (150 vs 300; paper: -60% (its text))" in (
         lines["swimmer"])
     assert "CEM-TD3 + AN vs CEM-TD3: pending (paper: -2.0% (3541 vs 3613))" in lines["hopper"]
+    # A base within one std of 0: the difference (30 - 5), not +500%.
+    assert ("CEM + IM vs CEM: +25 (30 vs 5, a difference: CEM's mean is within one std of 0; "
+            "paper: curves only)") in lines["ant"]
     assert "## Ablation curves: importance mixing" in text
     assert "(results/figures/importance_mixing/hopper.png)" in text
 
