@@ -107,27 +107,6 @@ def compose(*overrides: str) -> Config:
     return cli.build(OmegaConf.to_container(cfg, resolve=True), list(overrides))[0]
 
 
-# The modules whose tests take a minute or more (runs in subprocesses with forced devices, real
-# Brax physics) run first, longest first, so that pytest-xdist's workers end together instead of
-# one of them waiting out a long test at the end. Each module's tests stay together, in order.
-LONG_MODULES = (
-    "test_distributed.py",
-    "test_warp.py",
-    "test_resume.py",
-    "test_rundir.py",
-    "test_solver_loops.py",
-    "test_envs.py",
-)
-
-
-def pytest_collection_modifyitems(items):
-    def rank(item):
-        name = item.path.name
-        return LONG_MODULES.index(name) if name in LONG_MODULES else len(LONG_MODULES)
-
-    items.sort(key=rank)  # stable: the order within a module is kept
-
-
 def pytest_sessionfinish(session):
     if _OWN_CACHE:  # the process that made the session's cache (not an xdist worker)
         shutil.rmtree(_OWN_CACHE, ignore_errors=True)
