@@ -480,14 +480,14 @@ def _change(new: float, base: float) -> str:
     return f"{(new - base) / abs(base):+.1%}" if base else "n/a"
 
 
-def _our_change(ours: dict, base: dict, base_name: str) -> str:
+def _our_change(ours: dict, base: dict, base_name: str) -> tuple[str, str]:
     """Our mean against the base run's: relative, unless the base's mean is within one standard
-    deviation of 0 over its seeds (a percentage of it would be noise), then the difference."""
+    deviation of 0 over its seeds (a percentage of it would be noise), then the difference;
+    with the note that says so."""
     new, old = ours["mean"], base["mean"]
     if abs(old) <= (base.get("std") or 0.0):
-        note = f", a difference: {base_name}'s mean is within one std of 0"
-        return f"{new - old:+.0f} ({new:.0f} vs {old:.0f}{note}"
-    return f"{_change(new, old)} ({new:.0f} vs {old:.0f}"
+        return f"{new - old:+.0f}", f", a difference: {base_name}'s mean is within one std of 0"
+    return _change(new, old), ""
 
 
 def ablations(results: dict, env: str) -> list[str]:
@@ -507,7 +507,8 @@ def ablations(results: dict, env: str) -> list[str]:
             paper = "paper: curves only"
         ours, theirs = results.get((env, name)), results.get((env, base))
         if ours and theirs and ours.get("mean") is not None and theirs.get("mean") is not None:
-            value = f"{_our_change(ours, theirs, NAMES[base])}; {paper})"
+            change, note = _our_change(ours, theirs, NAMES[base])
+            value = f"{change} ({ours['mean']:.0f} vs {theirs['mean']:.0f}{note}; {paper})"
         else:
             value = f"pending ({paper})"
         lines.append(f"{NAMES[name]} vs {NAMES[base]}: {value}")

@@ -174,7 +174,7 @@ def test_the_cli_on_2_devices_equals_1_device_to_float_rounding(tmp_path):
     for devices in (2, 1, "pop2"):
         run_dir = tmp_path / f"devices{devices}"
         placement = ["devices=1", "pop_devices=2"] if devices == "pop2" else [f"devices={devices}"]
-        retire = "retire_saving=0" if devices == 2 else "retire_seeds=false"  # 1 recompile less
+        retire = "retire_saving=0" if devices == 2 else "retire_seeds=false"
         args = [
             *CLI_TINY_ARGS,
             *placement,
