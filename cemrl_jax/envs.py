@@ -1,11 +1,12 @@
 """Environments: Brax by name, plus pure-JAX toy environments with the same interface.
 
-This is the only module that imports Brax (with the toy tasks below): the rest of the package
-meets environments through it, imported where one is made, so `Config` and the algorithms import
-without Brax. Every environment is a `brax.envs.base.Env`:
-`reset(key) -> State`, `step(state, action) -> State`, `observation_size`, `action_size`. We use the
-raw (unwrapped) environments: the rollout owns the time limit and the validity mask, so no
-auto-reset or episode wrapper is needed. `State.done` is a true termination only.
+This is the only module that imports Brax, and only when a Brax environment is named: the rest of
+the package meets environments through it, so `Config`, the algorithms and a run on a toy task
+import without Brax (whose import, MJX and MuJoCo Warp with it, takes seconds). Every environment
+has the interface of a `brax.envs.base.Env`: `reset(key) -> State`, `step(state, action) ->
+State`, `observation_size`, `action_size`; the toy tasks' `ToyState` has the fields of Brax's
+`State`. We use the raw (unwrapped) environments: the rollout owns the time limit and the validity
+mask, so no auto-reset or episode wrapper is needed. `State.done` is a true termination only.
 
 Backends: every Brax environment runs on `mjx` (the default) except `swimmer`, which Brax
 implements for `generalized` only.
@@ -26,16 +27,19 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax import envs as brax_envs
-from brax.envs.base import Env, State
+from flax import struct
 
 from cemrl_jax import solver_loops
 from cemrl_jax.config import LINESEARCHES, PG_LOOPS  # how the solvers run their loops
 from cemrl_jax.rollout import SOLVER_LIMIT_BITS
+
+if TYPE_CHECKING:
+    from brax.envs.base import Env
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")
 PHYSICS = ("jax", "warp")  # MJX's implementations: its JAX code, or MuJoCo Warp
@@ -45,7 +49,19 @@ BACKEND_SUPPORT = {"swimmer": ("generalized",)}
 _HIDDEN_BRAX_ENVS = ("fast",)
 
 
-class PointEnv(Env):
+@struct.dataclass
+class ToyState:
+    """A toy task's state: the fields of Brax's `brax.envs.base.State`, without physics."""
+
+    pipeline_state: None
+    obs: jax.Array  # [2]: the point
+    reward: jax.Array  # []
+    done: jax.Array  # []: 1.0 once the episode has ended
+    metrics: dict[str, jax.Array] = struct.field(default_factory=dict)
+    info: dict[str, Any] = struct.field(default_factory=dict)  # {"t": the step count}
+
+
+class PointEnv:
     """A point in the plane that must reach the origin: x' = clip(x + 0.1 a), r = 1 - |x'|.
 
     Cheap to compile and solved by a linear policy (a = -x), so a learning check needs a few
@@ -69,14 +85,18 @@ class PointEnv(Env):
     def backend(self) -> str:
         return "toy"
 
-    def reset(self, rng: jax.Array) -> State:
+    @property
+    def unwrapped(self) -> PointEnv:
+        return self
+
+    def reset(self, rng: jax.Array) -> ToyState:
         x = jax.random.uniform(rng, (2,), minval=-1.0, maxval=1.0)
         zero = jnp.zeros(())
-        return State(
+        return ToyState(
             pipeline_state=None, obs=x, reward=zero, done=zero, info={"t": jnp.zeros((), jnp.int32)}
         )
 
-    def step(self, state: State, action: jax.Array) -> State:
+    def step(self, state: ToyState, action: jax.Array) -> ToyState:
         x = jnp.clip(state.obs + 0.1 * jnp.clip(action, -1.0, 1.0), -2.0, 2.0)
         dist = jnp.linalg.norm(x)
         reward = 1.0 - dist
@@ -98,6 +118,8 @@ TOY_ENVS = {
 
 
 def brax_env_names() -> tuple[str, ...]:
+    from brax import envs as brax_envs
+
     return tuple(sorted(n for n in brax_envs._envs if n not in _HIDDEN_BRAX_ENVS))
 
 
@@ -197,6 +219,8 @@ def make_env(
         return TOY_ENVS[name]()
     if backend != "mjx":
         _patch_brax_fluid()
+    from brax import envs as brax_envs
+
     env = brax_envs.get_environment(name, backend=backend)
     options = {}
     if solver_iterations:

@@ -218,10 +218,18 @@ def test_swimmer_is_generalized_only():
     assert Config(env="swimmer", backend="generalized").backend == "generalized"
 
 
-def test_building_a_config_imports_no_brax():
+def test_building_a_config_and_tracing_a_toy_run_import_no_brax():
+    """Brax's import (MJX and MuJoCo Warp with it) takes seconds: a Config, the command line's
+    module and a whole toy run, traced, import neither Brax nor MuJoCo."""
     code = (
         "import sys; from cemrl_jax import Config; "
         "c = Config(algo='erl', env='hopper'); c.episodes_per_generation; c.twin_critic; "
+        "assert 'brax' not in sys.modules, 'brax imported'; "
+        "import jax, experiments.run; from cemrl_jax import make_train; "
+        "toy = Config(env='toy_terminating', actor_hidden=(4,), critic_hidden=(4,), "
+        "pop_size=2, num_learners=1, num_elites=1, batch_size=4, buffer_size=100, "
+        "start_steps=4, total_steps=40, episode_length=4); "
+        "jax.eval_shape(make_train(toy), jax.random.key(0)); "
         "assert 'brax' not in sys.modules, 'brax imported'; "
         "assert 'mujoco' not in sys.modules, 'mujoco imported'"
     )
