@@ -69,6 +69,10 @@ TINY = dict(
 )
 
 # The same kind of tiny run from the command line (tests of experiments.run and of resume=).
+# A command-line run's own compile cache off: the session's (JAX_COMPILATION_CACHE_DIR, above)
+# serves it, shared by every worker and process of the session.
+SESSION_CACHE = "compile_cache=null"
+
 CLI_TINY_ARGS = [
     "env=toy_terminating",
     "episode_length=20",

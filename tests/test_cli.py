@@ -16,7 +16,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import pytest
 import yaml
-from conftest import CLI_TINY_ARGS, compose
+from conftest import CLI_TINY_ARGS, SESSION_CACHE, compose
 
 from cemrl_jax import Config
 
@@ -39,10 +39,7 @@ def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 def run(tmp_path_factory):
     """(run dir, finished process) of one CLI run."""
     run_dir = tmp_path_factory.mktemp("cli") / "run"
-    cache = tmp_path_factory.getbasetemp() / "cemrl_xla_cache"
-    result = run_cli(
-        *TINY_ARGS, f"compile_cache={cache}", f"hydra.run.dir={run_dir}", cwd=run_dir.parent
-    )
+    result = run_cli(*TINY_ARGS, SESSION_CACHE, f"hydra.run.dir={run_dir}", cwd=run_dir.parent)
     assert result.returncode == 0, result.stderr
     return run_dir, result
 

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import CLI_TINY_ARGS
+from conftest import CLI_TINY_ARGS, SESSION_CACHE
 
 from cemrl_jax import distributed
 
@@ -180,7 +180,7 @@ def test_the_cli_on_2_devices_equals_1_device_to_float_rounding(tmp_path):
             *placement,
             "tensorboard=false",
             retire,
-            f"compile_cache={tmp_path / 'cache'}",
+            SESSION_CACHE,
             f"hydra.run.dir={run_dir}",
         ]
         result = cli(args, devices=2)
@@ -230,7 +230,7 @@ def test_the_cli_as_two_processes_resumed_equals_one_process_bit_for_bit(tmp_pat
     through: process 0's metrics.csv equals it, bit for bit; only process 0 writes the run."""
     from conftest import metrics_without_wall_time
 
-    cache = f"compile_cache={tmp_path / 'cache'}"  # the resumed processes reuse the programs
+    cache = SESSION_CACHE  # the resumed processes reuse the programs
     common = [*CLI_TINY_ARGS, "tensorboard=false", cache, "retire_seeds=false"]
     dirs = [tmp_path / f"process{i}" for i in range(2)]
     run_processes(lambda i: [*common, "total_steps=1500", f"hydra.run.dir={dirs[i]}"])

@@ -15,7 +15,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import CLI_TINY_ARGS, assert_same_tree, final_checkpoint, metrics_without_wall_time
+from conftest import (
+    CLI_TINY_ARGS,
+    SESSION_CACHE,
+    assert_same_tree,
+    final_checkpoint,
+    metrics_without_wall_time,
+)
 
 from cemrl_jax import Config
 from cemrl_jax.checkpoint import Checkpointer
@@ -24,10 +30,6 @@ from cemrl_jax.checkpoint import Checkpointer
 # at different generations and the runner must freeze the first one while the other finishes.
 TINY_ARGS = CLI_TINY_ARGS
 TIMEOUT = 900
-
-
-def shared_cache(tmp_path_factory) -> Path:
-    return tmp_path_factory.getbasetemp() / "cemrl_xla_cache"
 
 
 def cli_command(*args: str) -> list[str]:
@@ -66,7 +68,7 @@ def reference(tmp_path_factory) -> Path:
     run_dir = tmp_path_factory.mktemp("reference") / "run"
     result = run_cli(
         *TINY_ARGS,
-        f"compile_cache={shared_cache(tmp_path_factory)}",
+        SESSION_CACHE,
         f"hydra.run.dir={run_dir}",
         cwd=run_dir.parent,
     )
@@ -74,11 +76,9 @@ def reference(tmp_path_factory) -> Path:
     return run_dir
 
 
-def test_sigterm_then_sigkill_then_resume_ends_like_an_uninterrupted_run(
-    tmp_path, tmp_path_factory, reference
-):
+def test_sigterm_then_sigkill_then_resume_ends_like_an_uninterrupted_run(tmp_path, reference):
     run_dir = tmp_path / "run"
-    cache = f"compile_cache={shared_cache(tmp_path_factory)}"
+    cache = SESSION_CACHE
 
     # 1. SIGTERM mid-run: a checkpoint at the generation it stopped at, a clean exit.
     proc = subprocess.Popen(

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import CLI_TINY_ARGS, tiny_config
-from test_resume import cli_command, run_cli, shared_cache, wait_for_rows
+from conftest import CLI_TINY_ARGS, SESSION_CACHE, tiny_config
+from test_resume import cli_command, run_cli, wait_for_rows
 
 from cemrl_jax.checkpoint import Checkpointer
 
@@ -41,11 +41,11 @@ def _env() -> dict[str, str]:
 
 
 def test_a_second_process_is_refused_naming_the_holder_and_a_dead_holder_s_lock_is_taken_over(
-    tmp_path, tmp_path_factory
+    tmp_path,
 ):
     run_dir = tmp_path / "run"
     long_run = [a for a in CLI_TINY_ARGS if not a.startswith("total_steps=")]
-    cache = f"compile_cache={shared_cache(tmp_path_factory)}"
+    cache = SESSION_CACHE
     first = subprocess.Popen(
         cli_command(*long_run, "total_steps=2000000", cache, f"hydra.run.dir={run_dir}"),
         cwd=tmp_path,
