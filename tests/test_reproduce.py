@@ -157,6 +157,9 @@ def test_the_report_puts_the_paper_beside_ours_and_judges_the_claims(tmp_path):
         ("ant", "cem_td3"): _result("ant", "cem_td3", [1000, 1000]),
         ("ant", "td3"): _result("ant", "td3", [2000, 2000]),
         ("ant", "cem"): _result("ant", "cem", [900, 900]),
+        # a cell merged from two parts, one on each card
+        ("swimmer", "cem"): {**_result("swimmer", "cem", [300, 350]),
+                             "device": "NVIDIA H100 80GB HBM3, NVIDIA H200"},
     }
     text = reproduce.report(results, figures=[])
     hopper = next(line for line in text.splitlines() if line.startswith("| hopper |"))
@@ -180,7 +183,7 @@ def test_the_report_puts_the_paper_beside_ours_and_judges_the_claims(tmp_path):
     assert "(2.6% vs 27.2%; paper: <= (2.9% vs 5.1%))" in claims["hopper"]
     assert "CEM-TD3 >> CEM: pending (paper: does not hold (75 vs 351))" in claims["swimmer"]
     assert "CEM-TD3 >= TD3: pending (paper: holds (75 vs 63))" in claims["swimmer"]
-    assert "Cards: H100 80GB HBM3." in text and "## Table 2" in text
+    assert "Cards: H100 80GB HBM3, H200." in text and "## Table 2" in text  # each card once
     assert "[3 seeds, H100 80GB HBM3]" in cells[6]
 
 
