@@ -310,11 +310,11 @@ def test_an_inactive_step_plays_nothing_and_learns_nothing(algo):
     is what test_vmap_over_seeds_equals_single_runs and tests/test_driver.py check)."""
     config = Config(**{**TINY, "algo": algo, "start_steps": 20, "total_steps": 400})
     trainer = make_trainer(config)
-    step = jax.jit(trainer.step)
-    state = trainer.init(jax.random.key(0))
+    step = jax.jit(trainer.step)  # `active` traced: one program for both (the driver's way)
+    state = jax.jit(trainer.init)(jax.random.key(0))
     for _ in range(3):  # past start_steps: the next generation would learn
-        state, _ = step(state)
-    _, plain = step(state)
+        state, _ = step(state, True)
+    _, plain = step(state, True)
     idle_state, idle = step(state, False)
     assert int(plain["play_steps" if "play_steps" in plain else "env_steps"]) > 0
     assert int(idle_state.total_steps) == int(state.total_steps)  # nothing counted
