@@ -562,9 +562,9 @@ def orderings(results: dict, env: str) -> list[str]:
 def report(results: dict, figures: list[str], ablation_figures: dict | None = None) -> str:
     """REPRODUCTION.md's text. `figures`: the main figures' paths; `ablation_figures`: a
     FIGURE_GROUPS folder -> its figures' paths."""
-    # Each card once, also those of a cell merged from parts on several ("H100 80GB HBM3, H200").
-    cards = sorted({c for r in results.values() if r.get("device")
-                    for c in card(r["device"]).split(", ")})
+    # Each card once, also those of a cell merged from parts on several devices ("a, b").
+    cards = sorted({card(d) for r in results.values() if r.get("device")
+                    for d in r["device"].split(", ")})
     out = [
         "# Reproduction: the paper's Tables 1-2 on Brax",
         "",
