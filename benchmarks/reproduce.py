@@ -6,7 +6,9 @@ seeds vmapped in one program, 1M counted steps). Each run is one
 `--runs/<env>-<algo>`, one after another (processes sharing a GPU take turns). A run that is done
 (every seed has its final-evaluation row) is skipped; one that a `--deadline` stopped (SIGTERM: the
 runner writes a checkpoint) is resumed by the next call, so a 1M-step run finishes over several
-calls on the same machine. After every run, `--results/<env>-<algo>.json` holds its final scores
+calls on the same machine; the stopped run's line says what it has left at the pace of its last
+20 generations (`pace`: the slowest seed's generations to go, times a generation's seconds).
+After every run, `--results/<env>-<algo>.json` holds its final scores
 per seed, mean, std and median, each seed's curve, the card, the commit, compile and training
 seconds, and `--results/<env>-<algo>/` a copy of the run's `config.yaml` and `metrics.csv`, from
 which the report draws its figures (run directories need not travel). Each environment's runs get
@@ -308,6 +310,47 @@ def collect(args, env: str, name: str, run_dir: Path) -> dict:
     return result
 
 
+def pace(run_dir: Path, total_steps: int, window: int = 20) -> str | None:
+    """What a stopped run has left, at the pace of its last `window` generations: the counted
+    steps of its seeds and, for those short of `total_steps`, the generations and seconds to go,
+    set by the seed that needs the most generations (a vmapped run lasts as long as its slowest
+    seed). A seed gains its own steps a generation (the sum of its episodes' lengths); a
+    generation takes the median of the window's times. None: no generation logged yet."""
+    metrics = run_dir / "metrics.csv"
+    if not metrics.is_file():
+        return None
+    by_seed: dict[str, list[tuple[int, float, float]]] = {}
+    with open(metrics) as f:
+        for r in csv.DictReader(f):
+            if r.get("final_eval") not in ("1", "True"):
+                by_seed.setdefault(r["seed"], []).append(
+                    (int(r["generation"]), float(r["env_steps"]), float(r["wall_time"])))
+    if not by_seed:
+        return None
+    last = {seed: rows[-1][1] for seed, rows in by_seed.items()}
+    low, high = min(last.values()), max(last.values())
+    text = (f"counted steps per seed {low:,.0f} to {high:,.0f} "
+            f"({low / total_steps:.0%} to {high / total_steps:.0%} of {total_steps:,})")
+    to_go = {}  # seed -> (generations to go, steps a generation)
+    times = []
+    for seed, rows in by_seed.items():
+        rows = rows[-(window + 1):]
+        if last[seed] >= total_steps or len(rows) < 2:
+            continue
+        (g0, s0, _), (g1, s1, _) = rows[0], rows[-1]
+        rate = (s1 - s0) / (g1 - g0)
+        to_go[seed] = (np.ceil((total_steps - s1) / rate) if rate > 0 else np.inf, rate)
+        times += [(b[2] - a[2]) / (b[0] - a[0]) for a, b in zip(rows[:-1], rows[1:], strict=True)]
+    if not to_go:
+        return text
+    seed = max(to_go, key=lambda k: to_go[k][0])
+    generations, rate = to_go[seed]
+    per_generation = float(np.median(times))
+    return (f"{text}; to go at the last {window} generations' pace: ~{generations:,.0f} "
+            f"generations (seed {seed}: {rate:,.0f} steps a generation) x {per_generation:.1f} s "
+            f"= ~{generations * per_generation:,.0f} s (less once finished seeds retire)")
+
+
 def plan(args) -> list[tuple[str, str]]:
     """The (run name, environment) pairs to run, in order: each run name (`--algos`, else the
     `--stage`s') on each of `--envs` that the paper runs it on. Every name is checked first."""
@@ -352,6 +395,9 @@ def run_plan(args) -> list[dict]:
         result = collect(args, env, name, run_dir)
         print(f"{env} {name}: {'done' if result['done'] else 'stopped'}, "
               f"{result['seeds']} seeds, mean {result['mean']}", flush=True)
+        left = None if result["done"] else pace(run_dir, args.total_steps)
+        if left:
+            print(f"{env} {name}: {left}", flush=True)
         results.append(result)
     return results
 

@@ -287,3 +287,31 @@ def test_the_commit_named_for_a_copy_of_the_tree_wins_over_its_git_history(monke
     assert reproduce.head_commit() == "0123456"
     monkeypatch.delenv("CEMRL_COMMIT")
     assert reproduce.head_commit() != "0123456"
+
+
+def test_a_stopped_run_says_what_is_left_at_its_last_generations_pace(tmp_path):
+    """Two seeds, 30 generations: seed 0 gains 100 steps a generation, then 300 over its last
+    ten; seed 1 gains 400 throughout. Generations take 2 s, one 9 s. With the budget at 12,000
+    and a window of 10: seed 0 (at 5,000) needs ceil(7,000 / 300) = 24 generations, seed 1 (at
+    12,000) none; the median generation is 2 s: ~48 s. A final-evaluation row is not a
+    generation."""
+    run = tmp_path / "run"
+    run.mkdir()
+    fields = ["seed", "generation", "env_steps", "wall_time", "final_eval"]
+    with open(run / "metrics.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(fields)
+        wall = 0.0
+        for g in range(1, 31):
+            wall += 9.0 if g == 25 else 2.0
+            steps0 = 100 * min(g, 20) + 300 * max(g - 20, 0)
+            writer.writerow([0, g, steps0, wall, 0])
+            writer.writerow([1, g, 400 * g, wall, 0])
+        writer.writerow([1, 30, 12000, wall + 50.0, 1])
+    line = reproduce.pace(run, 12_000, window=10)
+    assert line.startswith("counted steps per seed 5,000 to 12,000 (42% to 100% of 12,000)")
+    assert "~24 generations (seed 0: 300 steps a generation) x 2.0 s = ~48 s" in line
+    # Every seed at the budget: the steps alone; no generation yet: nothing to say.
+    assert reproduce.pace(run, 5_000, window=10) == (
+        "counted steps per seed 5,000 to 12,000 (100% to 240% of 5,000)")
+    assert reproduce.pace(tmp_path, 12_000) is None
