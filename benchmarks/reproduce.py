@@ -327,6 +327,9 @@ def pace(run_dir: Path, total_steps: int, window: int = 20) -> str | None:
                     (int(r["generation"]), float(r["env_steps"]), float(r["wall_time"])))
     if not by_seed:
         return None
+    # One row a generation, in order (a run resumed from an earlier checkpoint logs some again).
+    by_seed = {seed: sorted({g: (g, s, w) for g, s, w in rows}.values())
+               for seed, rows in by_seed.items()}
     last = {seed: rows[-1][1] for seed, rows in by_seed.items()}
     low, high = min(last.values()), max(last.values())
     text = (f"counted steps per seed {low:,.0f} to {high:,.0f} "

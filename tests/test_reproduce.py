@@ -315,3 +315,9 @@ def test_a_stopped_run_says_what_is_left_at_its_last_generations_pace(tmp_path):
     assert reproduce.pace(run, 5_000, window=10) == (
         "counted steps per seed 5,000 to 12,000 (100% to 240% of 5,000)")
     assert reproduce.pace(tmp_path, 12_000) is None
+    # A run resumed from the checkpoint before its last row logs that generation again: one row
+    # a generation counts (two rows of generation 30 in a row would divide by zero).
+    with open(run / "metrics.csv", "a", newline="") as f:
+        csv.writer(f).writerow([0, 30, 5000, 67.0, 0])
+    assert "~24 generations (seed 0: 300 steps a generation) x 2.0 s" in reproduce.pace(
+        run, 12_000, window=10)
