@@ -1,19 +1,18 @@
 """The paper's Tables 1-2 and learning curves: run a plan, resume it, collect it, write the report.
 
 A plan is a list of (environment, algorithm) runs with one seed count and budget (the paper: ten
-seeds vmapped in one program, 1M counted steps). Each run is one
-`python -m experiments.run env=<env> algo=<algo> num_seeds=<n> total_steps=<steps>` in
-`--runs/<env>-<algo>`, one after another (processes sharing a GPU take turns). A run that is done
-(every seed has its final-evaluation row) is skipped; one that a `--deadline` stopped (SIGTERM: the
-runner writes a checkpoint) is resumed by the next call, so a 1M-step run finishes over several
-calls on the same machine; the stopped run's line says what it has left at the pace of its last
-20 generations (`pace`: the slowest seed's generations to go, times a generation's seconds).
-After every run, `--results/<env>-<algo>.json` holds its final scores
-per seed, mean, std and median, each seed's curve, the card, the commit, compile and training
-seconds, and `--results/<env>-<algo>/` a copy of the run's `config.yaml` and `metrics.csv`, from
-which the report draws its figures (run directories need not travel). Each environment's runs get
-its `ENV_SETTINGS` (swimmer: `backend=generalized`; hopper, halfcheetah, walker2d:
-`solver_ls_iterations=10`); a `--set` of the same key wins.
+seeds vmapped in one program, 1M counted steps). Each run is one `python -m experiments.run
+env=<env> algo=<algo> num_seeds=<n> total_steps=<steps>` in `--runs/<env>-<algo>`, one after another
+(processes sharing a GPU take turns). A run that is done (every seed has its final-evaluation row)
+is skipped; one that a `--deadline` stopped (SIGTERM: the runner writes a checkpoint) is resumed by
+the next call, so a 1M-step run finishes over several calls on the same machine; the stopped run's
+line says what it has left at the pace of its last 20 generations (`pace`: the slowest seed's
+generations to go, times a generation's seconds). After every run, `--results/<env>-<algo>.json`
+holds its final scores per seed, mean, std and median, each seed's curve, the card, the commit,
+compile and training seconds, and `--results/<env>-<algo>/` a copy of the run's `config.yaml` and
+`metrics.csv`, from which the report draws its figures (run directories need not travel), and of its
+`run.log`. Each environment's runs get its `ENV_SETTINGS` (swimmer: `backend=generalized`; hopper,
+halfcheetah, walker2d: `solver_ls_iterations=10`); a `--set` of the same key wins.
 
     python -m benchmarks.reproduce --stage 1 --deadline 540         # CEM-TD3 and CEM, 5 envs
     python -m benchmarks.reproduce --stage 2                          # TD3
@@ -287,10 +286,11 @@ def collect(args, env: str, name: str, run_dir: Path) -> dict:
     part = part_name(args, env, name)
     commit, date = trained_by(run_dir, out / f"{part}.json")
     # The curves travel with the results: a copy of the run's config and metrics (small), from
-    # which the report draws its figures on any machine.
+    # which the report draws its figures on any machine, and its log (the card, the launches),
+    # from which `benchmarks.run_profile` splits its time into rollouts and gradient steps.
     copy = out / part
     copy.mkdir(parents=True, exist_ok=True)
-    for file in RUN_FILES:
+    for file in (*RUN_FILES, "run.log"):
         if (run_dir / file).is_file():
             shutil.copyfile(run_dir / file, copy / file)
     result = {

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import re
 from collections import defaultdict
 from pathlib import Path
@@ -125,7 +126,17 @@ def read_run(path: Path) -> tuple[list[dict], str, tuple[int, ...]]:
     log = csv_path.parent / "run.log"
     text = log.read_text(errors="replace") if log.exists() else ""
     starts = tuple(int(g) for g in RESUMED.findall(text))
-    return rows, logged_device(text) or "unknown", starts
+    return rows, logged_device(text) or _collected_device(csv_path.parent) or "unknown", starts
+
+
+def _collected_device(folder: Path) -> str | None:
+    """The card of a run copied into a results folder by `benchmarks.reproduce` (its
+    `<folder>.json` beside it), for copies made before the run's log travelled with them."""
+    result = folder.parent / f"{folder.name}.json"
+    try:
+        return json.loads(result.read_text()).get("device")
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def main(argv=None):

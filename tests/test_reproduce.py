@@ -66,6 +66,15 @@ def test_a_plan_runs_collects_and_then_skips_what_is_done(tmp_path, capsys):
     copy = tmp_path / "results" / "toy_terminating-cem"
     assert (copy / "metrics.csv").read_bytes() == (
         tmp_path / "runs" / "toy_terminating-cem" / "metrics.csv").read_bytes()
+    # ... and its log: `benchmarks.run_profile` reads the card from it, or, for a copy made
+    # without one, from the result beside the copy.
+    from benchmarks import run_profile
+
+    assert (copy / "run.log").read_text() == (
+        tmp_path / "runs" / "toy_terminating-cem" / "run.log").read_text()
+    assert result["device"] and run_profile.read_run(copy)[1] == result["device"]
+    (copy / "run.log").unlink()
+    assert run_profile.read_run(copy)[1] == result["device"]
     shutil.rmtree(tmp_path / "runs")
     report = tmp_path / "REPRODUCTION.md"
     reproduce.main(["--results", str(tmp_path / "results"), "--report", str(report)])
