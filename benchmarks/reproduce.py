@@ -335,20 +335,18 @@ def pace(run_dir: Path, total_steps: int, window: int = 20) -> str | None:
     text = (f"counted steps per seed {low:,.0f} to {high:,.0f} "
             f"({low / total_steps:.0%} to {high / total_steps:.0%} of {total_steps:,})")
     to_go = {}  # seed -> (generations to go, steps a generation)
-    times = []
     for seed, rows in by_seed.items():
-        rows = rows[-(window + 1):]
-        if last[seed] >= total_steps or len(rows) < 2:
-            continue
-        (g0, s0, _), (g1, s1, _) = rows[0], rows[-1]
-        rate = (s1 - s0) / (g1 - g0)
-        to_go[seed] = (np.ceil((total_steps - s1) / rate) if rate > 0 else np.inf, rate)
-        times += [(b[2] - a[2]) / (b[0] - a[0]) for a, b in zip(rows[:-1], rows[1:], strict=True)]
+        (g0, s0, _), (g1, s1, _) = rows[-(window + 1):][0], rows[-1]
+        if s1 < total_steps and g1 > g0:
+            rate = (s1 - s0) / (g1 - g0)
+            to_go[seed] = (np.ceil((total_steps - s1) / rate) if rate > 0 else np.inf, rate)
     if not to_go:
         return text
     seed = max(to_go, key=lambda k: to_go[k][0])
     generations, rate = to_go[seed]
-    per_generation = float(np.median(times))
+    rows = by_seed[seed][-(window + 1):]  # the seeds of a vmapped run share their wall times
+    per_generation = float(np.median(
+        [(b[2] - a[2]) / (b[0] - a[0]) for a, b in zip(rows[:-1], rows[1:], strict=True)]))
     return (f"{text}; to go at the last {window} generations' pace: ~{generations:,.0f} "
             f"generations (seed {seed}: {rate:,.0f} steps a generation) x {per_generation:.1f} s "
             f"= ~{generations * per_generation:,.0f} s (less once finished seeds retire)")
