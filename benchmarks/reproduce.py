@@ -161,6 +161,25 @@ ENV_SETTINGS = {
     "halfcheetah": ("solver_ls_iterations=10",),
     "walker2d": ("solver_ls_iterations=10",),
 }
+# What a physics setting changes, and the evidence that the runs using it are the paper's task;
+# the report prints the entry of every setting that one of its runs used (the key of `key=value`).
+SETTING_EVIDENCE = {
+    "backend": "`backend=generalized`: Brax implements swimmer on its generalized backend only.",
+    "solver_ls_iterations": "`solver_ls_iterations=10`: MJX's Newton solver stops its line "
+                            "search after 10 iterations instead of the XML's 50; hopper's step "
+                            "2.8x faster (H100) with results identical to a converged solver's on "
+                            "every state checked, halfcheetah's 2.9x (H100) and walker2d's 2.2x "
+                            "(CPU) exactly as close to a converged solver as the XML's limits "
+                            "(`python -m benchmarks.mjx_solver`; benchmarks/RESULTS.md, "
+                            "2026-12-13 (b), 2026-12-14 (a) and (b)).",
+    "physics": "`physics=warp`: MuJoCo Warp steps the task instead of MJX's JAX code, with Brax's "
+               "reset, reward and observations. Over 1000 steps at `solver_ls_iterations=10` its "
+               "state equals MJX's to float32 rounding on hopper (qpos mean difference 1.1e-8, "
+               "max 4.8e-7) and differs by 3.4e-5 mean, 0.014 max on walker2d, as at the XML's "
+               "limits; CEM trained on hopper with it (200k steps, 3 seeds, CPU) makes the same "
+               "run as with MJX's physics, final returns 1032.5 ± 20.9 both (`python -m "
+               "benchmarks.physics`; benchmarks/RESULTS.md, 2026-12-16, 2026-12-21, 2026-12-24).",
+}
 
 
 # --- running ------------------------------------------------------------------------------------
@@ -506,6 +525,12 @@ def runs_table(results: dict) -> list[str]:
     return rows
 
 
+def settings_evidence(results: dict) -> list[str]:
+    """The `SETTING_EVIDENCE` entry of every setting some run used, in that dict's order."""
+    keys = {item.split("=", 1)[0] for r in results.values() for item in r.get("set") or ()}
+    return [text for key, text in SETTING_EVIDENCE.items() if key in keys]
+
+
 def _paper(name: str, env: str) -> str:
     if env in PAPER_CHANGES.get(name, {}):
         base = NAMES[split_run(name)[0]]
@@ -649,6 +674,10 @@ def report(results: dict, figures: list[str], ablation_figures: dict | None = No
                 "Counted steps: the mean over seeds of the last row (a seed's last generation "
                 "crosses the budget). Settings: `key=value` given to the runner beyond the "
                 "environment, algorithm, seeds and budget.", "", *runs_table(results)]
+        used = settings_evidence(results)
+        if used:
+            out += ["", "What each physics setting changes, and its evidence:", "",
+                    *(f"- {line}" for line in used)]
     if figures:
         out += ["", "## Learning curves", ""]
         out += [f"![{Path(f).stem}]({f})" for f in figures]

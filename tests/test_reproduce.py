@@ -196,6 +196,26 @@ def test_the_report_puts_the_paper_beside_ours_and_judges_the_claims(tmp_path):
     assert "[3 seeds, H100 80GB HBM3]" in cells[6]
 
 
+def test_the_report_gives_the_evidence_of_each_physics_setting_its_runs_used():
+    """Every physics setting that a run used gets its evidence line under the runs table, once;
+    settings no run used and settings that are the algorithm's (an ablation's) get none."""
+    results = {
+        ("hopper", "cem_td3"): {**_result("hopper", "cem_td3", [3000, 3100]),
+                                "set": ["solver_ls_iterations=10", "physics=warp"]},
+        ("hopper", "cem"): {**_result("hopper", "cem", [1000, 1100]),
+                            "set": ["solver_ls_iterations=10"]},
+        ("hopper", "cem+im"): {**_result("hopper", "cem", [1000, 1100]),
+                               "set": ["solver_ls_iterations=10", "importance_mixing=true"]},
+    }
+    text = reproduce.report(results, figures=[])
+    evidence = text[text.index("What each physics setting changes"):]
+    lines = [line for line in evidence.splitlines() if line.startswith("- `")]
+    assert [line.split("`")[1] for line in lines] == ["solver_ls_iterations=10", "physics=warp"]
+    assert "float32 rounding on hopper" in lines[1]
+    assert "What each physics setting" not in reproduce.report(
+        {("hopper", "cem"): _result("hopper", "cem", [1000])}, figures=[])
+
+
 def test_an_ablation_is_its_algorithm_with_the_variant_settings(tmp_path):
     parser = reproduce.make_parser()
     cmd = reproduce.command(parser.parse_args([]), "hopper", "cem_td3+im", tmp_path / "a")
