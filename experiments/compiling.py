@@ -9,7 +9,7 @@ has entries at all (a directory listing); whether one matches this program JAX o
 has hashed the program, which is what the event count reports afterwards.
 
 `compile_beside(what, lower)` compiles a program that is needed later (the final evaluation's)
-in a background thread while the run goes on.
+in a background thread while the run goes on; `beside(what, compile_)` runs any such compile.
 """
 
 from __future__ import annotations
@@ -80,15 +80,20 @@ def compile_notice(what: str, cache_dir: str | None, every_s: float = 30.0):
 
 
 def compile_beside(what: str, lower) -> concurrent.futures.Future:
-    """`lower().compile()` in a background thread, so that a program needed later (the final
-    evaluation's) compiles while the run trains; the future holds the compiled program. A daemon
-    thread: a run stopped before it is needed does not wait for it."""
+    """`lower().compile()` in a background thread (`beside`)."""
+    return beside(what, lambda: lower().compile())
+
+
+def beside(what: str, compile_) -> concurrent.futures.Future:
+    """`compile_()` in a background thread, so that programs needed later (the final
+    evaluation's, a smaller batch's) compile while the run trains; the future holds its result.
+    A daemon thread: a run stopped before it is needed does not wait for it."""
     future: concurrent.futures.Future = concurrent.futures.Future()
 
     def work() -> None:
         start = time.monotonic()
         try:
-            compiled = lower().compile()
+            compiled = compile_()
         except BaseException as e:  # re-raised where the program is needed
             future.set_exception(e)
             return

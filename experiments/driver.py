@@ -29,7 +29,10 @@ DEFAULT_COMPILE_CACHE = "~/.cache/cemrl_jax/xla"
 # run. In seed-generations (one seed's share of one generation), a compile costs ~36 of CEM on
 # hopper on 2 CPU cores (80 s against 2.2 s) and ~100 of CEM-TD3 on ant on an H100 (50 s against
 # ~0.5 s); finished seeds leave the batch only where they would otherwise run `retire_saving`
-# (RunOptions) more.
+# (RunOptions) more. On one device the compile runs beside the training while they ride along
+# `retire_lag` more generations (a fixed count: the same run every time), so on a GPU, where a
+# finished seed's share of a generation is small (~0.27 s of 4.66 s for 5 seeds of CEM-TD3 on
+# hopper, H200), the run no longer waits ~70 s for a compile that saves ~10 s.
 
 
 def generations_to_go(steps: int, generation: int, total: int) -> float:
@@ -81,6 +84,9 @@ class RunOptions:
     # seed-generations a retirement must save to pay for its compile (seed_generations_saved;
     # 0: finished seeds leave whenever another runs on)
     retire_saving: int = 50
+    # generations finished seeds ride along while the smaller batch's program compiles beside the
+    # training (one device; 0: they leave at once, the run waiting for the compile)
+    retire_lag: int = 20
     # devices the seeds are sharded over (cemrl_jax.distributed): a count that divides num_seeds,
     # or auto (0): every device when num_seeds divides evenly over them, else one
     devices: int | str = "auto"
@@ -110,7 +116,7 @@ class RunOptions:
         for name in ("num_seeds", "chunk", "keep_checkpoints", "pop_devices"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
-        for name in ("seed", "checkpoint_every", "retire_saving"):
+        for name in ("seed", "checkpoint_every", "retire_saving", "retire_lag"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
         if self.devices != distributed.AUTO and (isinstance(self.devices, str) or self.devices < 0):
@@ -259,42 +265,66 @@ class SeedBatch:
     def retire_finished(
         self, total_steps: np.ndarray, total: int, generation: int, saving: float
     ) -> bool:
-        """Takes the seeds that reached `total` steps out of the vmapped batch; True if it did.
+        """Takes the seeds that reached `total` steps out of the vmapped batch where that pays
+        (`finished_to_retire`); True if it did."""
+        finished, saved = self.finished_to_retire(total_steps, total, generation, saving)
+        if finished:
+            log.info(f"{self.leaving(finished, total_steps, total)}: compiling for "
+                     f"{self.names(self.running(finished))} alone (~{saved:.0f} seed-generations "
+                     "saved)")
+            self.retire(finished)
+        return bool(finished)
+
+    def finished_to_retire(
+        self, total_steps: np.ndarray, total: int, generation: int, saving: float, lag: int = 0
+    ) -> tuple[list[int], float]:
+        """The seeds (indices into seeds) that had better leave the vmapped batch now, and the
+        seed-generations that saves ([] and 0 where none should).
 
         Under vmap a finished seed's generation still runs (its result is then discarded), and a
         generation lasts as long as its slowest seed's: TD3's seeds, whose episodes differ in
         length, drift apart by tens of thousands of steps, and the last one would go on paying for
         the others' episodes and updates. Retiring costs one compilation for the smaller batch, so
-        it happens only where it saves `saving` seed-generations (`seed_generations_saved`), and
+        it happens only where it saves `saving` seed-generations (`seed_generations_saved`, less
+        the `lag` generations that the finished seeds still ride along while it compiles), and
         not while another seed about to finish could leave with them (`worth_waiting`).
         `total_steps`: [len(seeds)] counted steps of every seed, after `generation` generations.
         """
         finished = [i for i in self.active if total_steps[i] >= total]
         running = [i for i in self.active if total_steps[i] < total]
         if not (finished and running):
-            return False
+            return [], 0.0
         slowest = int(min(total_steps[i] for i in running))
         saved = seed_generations_saved(slowest, len(finished), generation, total)
+        saved -= lag * len(finished)
         steps = [int(total_steps[i]) for i in running]
         if saved < saving or worth_waiting(len(finished), steps, generation, total, saving):
-            return False
-        behind = total - slowest
+            return [], 0.0
+        return finished, saved
+
+    def running(self, finished: list[int]) -> list[int]:
+        """The active seeds (indices into seeds) that stay when `finished` leave."""
+        return [i for i in self.active if i not in finished]
+
+    def retire(self, finished: list[int]) -> None:
+        """Takes the seeds `finished` (indices into seeds, all active) out of the batch: their
+        states apart in `retired`, the others' stacked in `state`."""
+        running = self.running(finished)
         for i in finished:
-            row = self.active.index(i)
-            self.retired[i] = self.one_seed(row)
+            self.retired[i] = self.one_seed(self.active.index(i))
         rows = np.array([self.active.index(i) for i in running])
         self.state = jax.tree.map(lambda x: x[rows], self.state)
         self.active = running
 
-        def names(indices):
-            seeds = ", ".join(str(self.seeds[i]) for i in indices)
-            return f"seed{'s' if len(indices) > 1 else ''} {seeds}"
+    def names(self, indices: list[int]) -> str:
+        """"seed 3" or "seeds 0, 2": the seeds at `indices` (into seeds)."""
+        seeds = ", ".join(str(self.seeds[i]) for i in indices)
+        return f"seed{'s' if len(indices) > 1 else ''} {seeds}"
 
-        log.info(
-            f"{names(finished)} reached {total:,} steps: compiling for {names(running)} alone "
-            f"({behind:,} steps to go, ~{saved:.0f} seed-generations saved)"
-        )
-        return True
+    def leaving(self, finished: list[int], total_steps: np.ndarray, total: int) -> str:
+        """"seeds 3, 4 reached 1,000,000 steps (150,615 to go for the others)"."""
+        behind = total - int(min(total_steps[i] for i in self.running(finished)))
+        return f"{self.names(finished)} reached {total:,} steps ({behind:,} to go for the others)"
 
     def one_seed(self, row: int):
         """Row `row` of the state, on the first device (seeds sharded over several devices are

@@ -16,6 +16,7 @@ batch), `progress` (what the run shows), `checkpoints` (what it leaves in its di
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import importlib.util
 import logging
@@ -23,7 +24,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -45,7 +46,7 @@ from experiments.checkpoints import (
     write_run_config,
 )
 from experiments.checks import check_useful
-from experiments.compiling import compile_beside, compile_notice
+from experiments.compiling import beside, compile_beside, compile_notice
 from experiments.driver import (
     RunOptions,
     SeedBatch,
@@ -63,6 +64,15 @@ EXIT_OK = 0
 EXIT_USAGE = 2  # a bad option or config: nothing ran
 EXIT_NONFINITE = 3  # a generation produced NaN/inf: stopped, the bad state was not saved
 # Interrupted by a signal: 128 + its number (130 for Ctrl-C, 143 for SIGTERM), after a checkpoint.
+
+
+class Retiring(NamedTuple):
+    """Finished seeds that leave the batch after generation `at`, planned `retire_lag`
+    generations after they could, while the program of the seeds that stay compiles beside."""
+
+    finished: list[int]  # indices into the run's seeds
+    at: int
+    programs: concurrent.futures.Future  # (training step, final evaluation or None), compiled
 
 
 def run(
@@ -139,6 +149,8 @@ class Runner:
         # the seeds' states, those still training stacked (and sharded over num_devices)
         self.batch = SeedBatch(self.seeds, self.num_devices)
         self.final = None  # the final evaluation's program, compiling (`_lower`)
+        self.retiring: Retiring | None = None  # a retirement compiling beside the training
+        self.restored_retirements: dict[str, Any] = {}  # a checkpoint's "retired"/"retiring"
         if options.several_processes and options.retire_seeds:
             log.info("several processes: finished seeds stay in the batch (retire_seeds off)")
         try:
@@ -178,6 +190,7 @@ class Runner:
         self.generation = self.last_checkpoint = restored.generation
         self.total_steps = np.asarray(saved["total_steps"], np.int64)
         self.wall_before = float(saved["wall_time"])
+        self.restored_retirements = {k: saved[k] for k in ("retired", "retiring") if k in saved}
         log.info(
             f"resuming {self.run_dir} at generation {restored.generation} "
             f"({int(self.total_steps.min()):,} steps)"
@@ -221,8 +234,12 @@ class Runner:
             if self.batch.state is None:
                 self.batch.state = self.init(self.keys)
             init_time = time.monotonic() - start
-            self._retire_finished()  # a resumed run whose fast seeds are done compiles for the rest
+            self._retire_restored()  # a resumed run whose fast seeds are done compiles for the rest
             step = self._lower()
+        retiring = self.restored_retirements.get("retiring")
+        finished = self._still_finished(retiring["seeds"]) if retiring else []
+        if finished and self._retiring_seeds and self.num_devices == 1 and self.pop_mesh is None:
+            self._plan_retirement(finished, int(retiring["at"]))  # as planned before the stop
         step_time = time.monotonic() - start - init_time
         chunk = self.options.chunk
         parts = ([f"init {init_time:.1f} s"] if not self.resume else []) + [
@@ -246,17 +263,23 @@ class Runner:
             self.batch.state, self.budget = jax.device_put((self.batch.state, self.budget), copies)
         with self._population_mesh():
             step = driver.lower(self.batch.state, self.budget).compile()
-        self.final = None
-        if self.trainer.final_eval is not None:
-            state, metrics, progress = step.out_info
-            evaluation = make_final_evaluation(self.trainer, row_shapes(metrics), mesh)
-
-            def lower():
-                with self._population_mesh():
-                    return evaluation.lower((state, progress["crossed"]))
-
-            self.final = compile_beside("the final evaluation", lower)
+        lower = self._final_lowering(step, mesh)
+        self.final = None if lower is None else compile_beside("the final evaluation", lower)
         return step
+
+    def _final_lowering(self, step, mesh):
+        """A function lowering the final evaluation of `step`'s outputs (None: the trainer
+        has none)."""
+        if self.trainer.final_eval is None:
+            return None
+        state, metrics, progress = step.out_info
+        evaluation = make_final_evaluation(self.trainer, row_shapes(metrics), mesh)
+
+        def lower():
+            with self._population_mesh():
+                return evaluation.lower((state, progress["crossed"]))
+
+        return lower
 
     def _population_mesh(self):
         """The population's mesh as the context of a lowering (pop_devices > 1), else none."""
@@ -270,12 +293,96 @@ class Runner:
         self.batch.state, final = self.final.result()((self.batch.state, progress["crossed"]))
         return distributed.to_host(final)
 
-    def _retire_finished(self) -> bool:
-        """See `SeedBatch.retire_finished`; off with retire_seeds=false."""
-        retire = self.options.retire_seeds and not self.options.several_processes
-        return retire and self.batch.retire_finished(
-            self.total_steps, self.config.total_steps, self.generation, self.options.retire_saving
+    @property
+    def _retiring_seeds(self) -> bool:
+        return self.options.retire_seeds and not self.options.several_processes
+
+    def _retire_restored(self) -> None:
+        """A resumed run's seeds that had left the batch before its checkpoint (which holds every
+        seed) leave it again; a checkpoint without that record (older) decides by the rule."""
+        retired = self.restored_retirements.get("retired")
+        if not self._retiring_seeds:
+            return
+        if retired is None:
+            self.batch.retire_finished(self.total_steps, self.config.total_steps,
+                                       self.generation, self.options.retire_saving)
+            return
+        finished = self._still_finished(retired)
+        staying = self.batch.running(finished)
+        if finished and staying:
+            log.info(f"{self.batch.names(finished)} had left the batch: compiling for "
+                     f"{self.batch.names(staying)} alone")
+            self.batch.retire(finished)
+
+    def _still_finished(self, seeds: list[int]) -> list[int]:
+        """The indices of those of a checkpoint's `seeds` that have this run's budget (a resumed
+        run may have a larger one)."""
+        indices = [self.seeds.index(s) for s in seeds]
+        return [i for i in indices if self.total_steps[i] >= self.config.total_steps]
+
+    def _retirements(self, step):
+        """The program to go on with after a generation: `step`, or the one compiled for the
+        seeds that stay once finished ones leave the batch (SeedBatch.finished_to_retire). With
+        `retire_lag` (one device) that program compiles beside the training and they leave
+        `retire_lag` generations later; otherwise at once, the run waiting for the compile."""
+        if self.retiring is not None:
+            return self._take_retiring(step) if self.generation >= self.retiring.at else step
+        if not self._retiring_seeds:
+            return step
+        beside_ok = self.num_devices == 1 and self.pop_mesh is None
+        lag = self.options.retire_lag if beside_ok else 0
+        finished, saved = self.batch.finished_to_retire(
+            self.total_steps, self.config.total_steps, self.generation,
+            self.options.retire_saving, lag,
         )
+        if not finished:
+            return step
+        leaving = self.batch.leaving(finished, self.total_steps, self.config.total_steps)
+        staying = self.batch.names(self.batch.running(finished))
+        if lag:
+            at = self.generation + lag
+            log.info(f"{leaving}: compiling for {staying} alone beside the training; they leave "
+                     f"the batch after generation {at} (~{saved:.0f} seed-generations saved)")
+            self._plan_retirement(finished, at)
+            return step
+        log.info(f"{leaving}: compiling for {staying} alone (~{saved:.0f} seed-generations saved)")
+        self.batch.retire(finished)
+        start = time.monotonic()
+        with compile_notice("compiling for the remaining seeds", None) as notice:
+            step = self._lower()
+        log.info(f"compiled in {time.monotonic() - start:.1f} s{notice.cache}")
+        return step
+
+    def _plan_retirement(self, finished: list[int], at: int) -> None:
+        """Starts compiling, beside the training, the programs of the seeds that stay when
+        `finished` (indices into seeds) leave after generation `at` (one device)."""
+        rows = np.array([self.batch.active.index(i) for i in self.batch.running(finished)])
+        smaller = jax.eval_shape(lambda s: jax.tree.map(lambda x: x[rows], s), self.batch.state)
+        driver, budget = make_driver(self.options, self.trainer), self.budget
+
+        def compile_programs():
+            step = driver.lower(smaller, budget).compile()
+            lower = self._final_lowering(step, None)
+            return step, None if lower is None else lower().compile()
+
+        staying = self.batch.names(self.batch.running(finished))
+        programs = beside(f"the program for {staying}", compile_programs)
+        self.retiring = Retiring(finished, at, programs)
+
+    def _take_retiring(self, step):
+        """The planned retirement, now: the finished seeds leave; the smaller batch's programs."""
+        finished, _, programs = self.retiring
+        self.retiring = None
+        if not programs.done():
+            log.info("waiting for the program of the remaining seeds to compile ...")
+        step, final = programs.result()
+        self.batch.retire(finished)
+        self.final = None
+        if final is not None:
+            self.final = concurrent.futures.Future()
+            self.final.set_result(final)
+        log.info(f"{self.batch.names(finished)} left the batch after generation {self.generation}")
+        return step
 
     # --- the loop ------------------------------------------------------------------------------
 
@@ -374,11 +481,8 @@ class Runner:
             for row in rows:
                 self.returns[row["seed"]] = float(row.get("eval_return", math.nan))
             progress.update(self.total_steps.tolist(), self.generation, self.mean_return)
-            if not self.done and self._retire_finished():
-                start = time.monotonic()
-                with compile_notice("compiling for the remaining seeds", None) as notice:
-                    step = self._lower()
-                log.info(f"compiled in {time.monotonic() - start:.1f} s{notice.cache}")
+            if not self.done:
+                step = self._retirements(step)
             every = self.options.checkpoint_every  # at multiples of it, also after a resume
             if (
                 every
@@ -448,7 +552,12 @@ class Runner:
             "seeds": self.seeds,
             "wall_time": self.wall_time,
             "total_steps": [int(x) for x in self.total_steps],
+            # seeds out of the batch, and those planned to leave (a resumed run does the same)
+            "retired": [self.seeds[i] for i in sorted(self.batch.retired)],
         }
+        if self.retiring is not None:
+            meta["retiring"] = {"seeds": [self.seeds[i] for i in self.retiring.finished],
+                                "at": self.retiring.at}
         state = distributed.to_host(self.batch.full_state())  # every process takes part
         if self.primary:
             save_checkpoint(

@@ -49,7 +49,7 @@ class LogText(logging.Handler):
         self.lines.append(record.getMessage())
 
 
-def train(run_dir, retire, resume=False):
+def train(run_dir, retire, resume=False, lag=0):
     """Runs CONFIG (2 seeds, a checkpoint every generation, all kept); returns the log text."""
     from experiments import driver, runner
 
@@ -62,6 +62,7 @@ def train(run_dir, retire, resume=False):
         compile_cache=None,
         retire_seeds=retire,
         retire_saving=0,
+        retire_lag=lag,
     )
     handler, root = LogText(), logging.getLogger()
     root.addHandler(handler)
@@ -80,7 +81,8 @@ def retired(tmp_path_factory):
     """(run dir, log, the seed that finished first, the other, the generation it retired at)."""
     run_dir = tmp_path_factory.mktemp("retire") / "retired"
     log = train(run_dir, retire=True)
-    match = re.search(r"seed (\d) reached 240 steps: compiling for seed (\d) alone", log)
+    leaving = r"seed (\d) reached 240 steps \([\d,]+ to go for the others\)"
+    match = re.search(leaving + r": compiling for seed (\d) alone", log)
     assert match, log
     first, last = match.groups()
     header, *rows = metrics_without_wall_time(run_dir)
@@ -165,7 +167,11 @@ def test_a_retirement_must_save_more_than_its_compile_costs():
     # the slowest at 760k after 10 generations (76k a generation): ~3.2 to go: stays
     assert not batch.retire_finished(steps, 1_000_000, 10, saving)
     assert batch.active == [0, 1, 2, 3]
-    # after 200 generations (3.8k a generation): ~63 to go: seed 0 leaves
+    # after 200 generations (3.8k a generation): ~63 to go, less 20 generations riding along
+    # while the smaller batch compiles beside (retire_lag): ~43 saved, it stays; at once it leaves
+    assert batch.finished_to_retire(steps, 1_000_000, 200, saving, lag=20) == ([], 0.0)
+    finished, saved = batch.finished_to_retire(steps, 1_000_000, 200, saving, lag=10)
+    assert finished == [0] and saved == pytest.approx(240_000 / 3_800 - 10)
     assert batch.retire_finished(steps, 1_000_000, 200, saving)
     assert batch.active == [1, 2, 3] and batch.retired[0]["x"] == 0.0
     np.testing.assert_array_equal(batch.state["x"], [1.0, 2.0, 3.0])
@@ -212,3 +218,71 @@ def test_a_negative_retire_saving_is_refused():
 
     with pytest.raises(ValueError, match=r"^retire_saving=-1 must be >= 0"):
         driver.RunOptions(retire_saving=-1)
+
+
+LAG = 3  # generations the finished seed rides along while the last seed's program compiles
+
+
+@pytest.fixture(scope="module")
+def lagged(tmp_path_factory, retired):
+    """(run dir, log) of CONFIG with `retire_lag=LAG`: the seed leaves LAG generations after the
+    generation it retired at in `retired`."""
+    run_dir = tmp_path_factory.mktemp("lagged") / "lagged"
+    return run_dir, train(run_dir, retire=True, lag=LAG)
+
+
+def test_a_lagged_retirement_compiles_beside_and_leaves_lag_generations_later(tmp_path, retired,
+                                                                              lagged):
+    """With retire_lag the finished seed rides along LAG more generations while the last seed's
+    program compiles beside the training: until then the rows are those of a run that kept both
+    seeds, bit for bit; after it the last seed's agree to float32 rounding, and the finished
+    seed's state is restored exactly."""
+    _, _, done_first, last, retired_at = retired
+    run_dir, log = lagged
+    at = retired_at + LAG
+    assert re.search(rf"compiling for seed {last} alone beside the training; they leave the batch "
+                     rf"after generation {at}", log), log
+    assert f"seed {done_first} left the batch after generation {at}" in log
+    assert f"the program for seed {last}: compiled in" in log
+    kept = tmp_path / "kept"
+    train(kept, retire=False)
+    header, *rows = metrics_without_wall_time(run_dir)
+    _, *rows_kept = metrics_without_wall_time(kept)
+    generation = header.index("generation")
+    assert len(rows) == len(rows_kept)
+    alone = 0
+    for row, row_kept in zip(rows, rows_kept, strict=True):
+        if row[0] == done_first or int(row[generation]) <= at:
+            assert row == row_kept
+        else:
+            alone += 1
+            np.testing.assert_allclose(
+                np.asarray(row, float), np.asarray(row_kept, float), rtol=1e-4, atol=1e-6
+            )
+    assert alone > 0  # the last seed trained alone after the switch
+    a, b = host_leaves(final_checkpoint(run_dir).state), host_leaves(final_checkpoint(kept).state)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x[int(done_first)], y[int(done_first)])
+
+
+def test_a_run_resumed_before_a_planned_retirement_retires_when_planned(tmp_path, retired, lagged):
+    """Resumed from a checkpoint between the plan and the switch, the run keeps the plan (the
+    checkpoint records it): the seed leaves after the same generation, and the run ends bit for
+    bit where the uninterrupted one ended."""
+    _, _, done_first, _, retired_at = retired
+    run_dir, _ = lagged
+    copy = tmp_path / "resumed"
+    shutil.copytree(run_dir, copy)
+    start = retired_at + 1
+    ck = Checkpointer(copy / "checkpoints")
+    steps = ck.all()
+    ck.close()
+    assert start in steps
+    for step in steps:
+        if step > start:
+            shutil.rmtree(copy / "checkpoints" / str(step))
+    log = train(copy, retire=True, resume=True, lag=LAG)
+    assert f"resuming {copy} at generation {start}" in log
+    assert f"seed {done_first} left the batch after generation {retired_at + LAG}" in log
+    assert metrics_without_wall_time(copy) == metrics_without_wall_time(run_dir)
+    assert_same_tree(final_checkpoint(copy).state, final_checkpoint(run_dir).state)
