@@ -238,8 +238,11 @@ class Runner:
             step = self._lower()
         retiring = self.restored_retirements.get("retiring")
         finished = self._still_finished(retiring["seeds"]) if retiring else []
-        if finished and self._retiring_seeds and self.num_devices == 1 and self.pop_mesh is None:
+        if finished and self._retiring_seeds and self._compiles_beside:
             self._plan_retirement(finished, int(retiring["at"]))  # as planned before the stop
+        elif finished and self._retiring_seeds:
+            log.info(f"{self.batch.names(finished)} were to leave the batch after generation "
+                     f"{retiring['at']}; on several devices they leave by the rule (at once)")
         step_time = time.monotonic() - start - init_time
         chunk = self.options.chunk
         parts = ([f"init {init_time:.1f} s"] if not self.resume else []) + [
@@ -297,6 +300,12 @@ class Runner:
     def _retiring_seeds(self) -> bool:
         return self.options.retire_seeds and not self.options.several_processes
 
+    @property
+    def _compiles_beside(self) -> bool:
+        """Whether a smaller batch's program can compile beside the training (`retire_lag`):
+        on one device (seeds or populations sharded over several retire at once)."""
+        return self.num_devices == 1 and self.pop_mesh is None
+
     def _retire_restored(self) -> None:
         """A resumed run's seeds that had left the batch before its checkpoint (which holds every
         seed) leave it again; a checkpoint without that record (older) decides by the rule."""
@@ -329,8 +338,8 @@ class Runner:
             return self._take_retiring(step) if self.generation >= self.retiring.at else step
         if not self._retiring_seeds:
             return step
-        beside_ok = self.num_devices == 1 and self.pop_mesh is None
-        lag = self.options.retire_lag if beside_ok else 0
+        chunk = self.options.chunk  # generations advance a call (`chunk`) at a time
+        lag = chunk * math.ceil(self.options.retire_lag / chunk) if self._compiles_beside else 0
         finished, saved = self.batch.finished_to_retire(
             self.total_steps, self.config.total_steps, self.generation,
             self.options.retire_saving, lag,

@@ -49,8 +49,8 @@ class LogText(logging.Handler):
         self.lines.append(record.getMessage())
 
 
-def train(run_dir, retire, resume=False, lag=0):
-    """Runs CONFIG (2 seeds, a checkpoint every generation, all kept); returns the log text."""
+def train(run_dir, retire, resume=False, lag=0, chunk=1):
+    """Runs CONFIG (2 seeds, a checkpoint every call, all kept); returns the log text."""
     from experiments import driver, runner
 
     options = driver.RunOptions(
@@ -63,6 +63,7 @@ def train(run_dir, retire, resume=False, lag=0):
         retire_seeds=retire,
         retire_saving=0,
         retire_lag=lag,
+        chunk=chunk,
     )
     handler, root = LogText(), logging.getLogger()
     root.addHandler(handler)
@@ -286,3 +287,13 @@ def test_a_run_resumed_before_a_planned_retirement_retires_when_planned(tmp_path
     assert f"seed {done_first} left the batch after generation {retired_at + LAG}" in log
     assert metrics_without_wall_time(copy) == metrics_without_wall_time(run_dir)
     assert_same_tree(final_checkpoint(copy).state, final_checkpoint(run_dir).state)
+
+
+def test_with_chunks_the_lag_rounds_up_to_whole_calls(tmp_path, retired):
+    """Generations advance `chunk` at a time: a lag of 1 with chunk=2 is 2 generations, planned
+    after the call in which the first seed finished (an even generation) and kept to."""
+    _, _, done_first, _, retired_at = retired
+    log = train(tmp_path / "chunked", retire=True, lag=1, chunk=2)
+    planned = retired_at + retired_at % 2  # the end of the call holding generation retired_at
+    assert f"they leave the batch after generation {planned + 2}" in log, log
+    assert f"seed {done_first} left the batch after generation {planned + 2}" in log

@@ -27,7 +27,7 @@ deterministic: false      # XLA_FLAGS=--xla_gpu_deterministic_ops=true (slower o
 compile_cache: ~/.cache/cemrl_jax/xla   # JAX's persistent compilation cache (null: off)
 retire_seeds: true        # a seed that reached total_steps leaves the vmapped batch (1 recompile)
 retire_saving: 50         # ... where that saves this many seed-generations (0: whenever one runs on)
-retire_lag: 20            # ... riding along this many generations while it compiles beside (0: at once)
+retire_lag: 20            # ... after riding along this many generations while it compiles beside (0: at once)
 devices: auto             # devices the seeds are sharded over: a count dividing num_seeds, or auto
 pop_devices: 1            # devices every population is split over: a count dividing pop_size
 num_processes: 1          # processes (hosts) of one run: 1; N with process_id and coordinator; 0 = detect
