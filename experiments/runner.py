@@ -335,7 +335,7 @@ class Runner:
         `retire_lag` (one device) that program compiles beside the training and they leave
         `retire_lag` generations later; otherwise at once, the run waiting for the compile."""
         if self.retiring is not None:
-            return self._take_retiring(step) if self.generation >= self.retiring.at else step
+            return self._take_retiring() if self.generation >= self.retiring.at else step
         if not self._retiring_seeds:
             return step
         chunk = self.options.chunk  # generations advance a call (`chunk`) at a time
@@ -378,7 +378,7 @@ class Runner:
         programs = beside(f"the program for {staying}", compile_programs)
         self.retiring = Retiring(finished, at, programs)
 
-    def _take_retiring(self, step):
+    def _take_retiring(self):
         """The planned retirement, now: the finished seeds leave; the smaller batch's programs."""
         finished, _, programs = self.retiring
         self.retiring = None
