@@ -10,14 +10,19 @@ has hashed the program, which is what the event count reports afterwards.
 
 `compile_beside(what, lower)` compiles a program that is needed later (the final evaluation's)
 in a background thread while the run goes on; `beside(what, compile_)` runs any such compile.
+A process must not finalize while one runs (the interpreter aborts, exit 134, and XLA's compile
+cannot be interrupted): at exit Python waits for them (`atexit`), and `exit_process`, the
+command line's way out, ends the process at once instead.
 """
 
 from __future__ import annotations
 
+import atexit
 import concurrent.futures
 import contextlib
 import logging
 import os
+import sys
 import threading
 import time
 
@@ -27,6 +32,7 @@ _HIT = "/jax/compilation_cache/cache_hits"
 _REQUESTS = "/jax/compilation_cache/compile_requests_use_cache"
 _counts = {_HIT: 0, _REQUESTS: 0}
 _listening = False
+_compiling: set[threading.Thread] = set()  # `beside`'s threads still compiling
 
 
 def _listen() -> None:
@@ -100,5 +106,40 @@ def beside(what: str, compile_) -> concurrent.futures.Future:
         log.info(f"{what}: compiled in {time.monotonic() - start:.1f} s, beside the training")
         future.set_result(compiled)
 
-    threading.Thread(target=work, name=f"compile {what}", daemon=True).start()
+    def tracked() -> None:
+        try:
+            work()
+        finally:
+            _compiling.discard(thread)
+
+    thread = threading.Thread(target=tracked, name=f"compile {what}", daemon=True)
+    _compiling.add(thread)
+    thread.start()
     return future
+
+
+def compiling() -> bool:
+    """Whether a `beside` compile is still running."""
+    return any(t.is_alive() for t in list(_compiling))
+
+
+@atexit.register
+def _wait_for_compiles() -> None:
+    """At exit: a process that finalizes while XLA compiles in another thread aborts."""
+    for thread in list(_compiling):
+        thread.join()
+
+
+def exit_process(status) -> None:
+    """`sys.exit(status)`; where a `beside` compile still runs (a run stopped early, whose
+    smaller batch or final evaluation was not needed yet), the output flushed and `os._exit`:
+    the exit status stays the run's without waiting for a compile whose program nothing needs."""
+    if not compiling():
+        sys.exit(status)
+    code = 0 if status is None else status if isinstance(status, int) else 1
+    if not isinstance(status, int | None):
+        print(status, file=sys.stderr)
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -35,6 +35,7 @@ from cemrl_jax.config import Config  # noqa: E402
 from experiments import rundir  # noqa: E402
 from experiments.checkpoints import read_run_config  # noqa: E402
 from experiments.checks import check_useful  # noqa: E402
+from experiments.compiling import exit_process  # noqa: E402
 from experiments.driver import RunOptions  # noqa: E402
 from experiments.progress import quiet_libraries  # noqa: E402
 from experiments.runner import EXIT_USAGE, Runner  # noqa: E402
@@ -284,11 +285,15 @@ def _register_hydra() -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
+    status = 0
     try:
         _main(argv)
     except KeyboardInterrupt:  # Ctrl-C while setting up or compiling, or a second Ctrl-C
         print("interrupted; the checkpoints written so far are intact", file=sys.stderr)
-        sys.exit(128 + signal.SIGINT)
+        status = 128 + signal.SIGINT
+    except SystemExit as e:
+        status = e.code
+    exit_process(status)  # not waiting for a background compile that nothing needs any more
 
 
 def _main(argv: list[str] | None) -> None:
