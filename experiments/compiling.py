@@ -11,8 +11,8 @@ has hashed the program, which is what the event count reports afterwards.
 `compile_beside(what, lower)` compiles a program that is needed later (the final evaluation's)
 in a background thread while the run goes on; `beside(what, compile_)` runs any such compile.
 A process must not finalize while one runs (the interpreter aborts, exit 134, and XLA's compile
-cannot be interrupted): at exit Python waits for them (`atexit`), and `exit_process`, the
-command line's way out, ends the process at once instead.
+cannot be interrupted): at exit Python waits for them (`atexit`), and `exit_now`, the command
+line's way out while one runs, ends the process at once instead.
 """
 
 from __future__ import annotations
@@ -130,12 +130,10 @@ def _wait_for_compiles() -> None:
         thread.join()
 
 
-def exit_process(status) -> None:
-    """`sys.exit(status)`; where a `beside` compile still runs (a run stopped early, whose
-    smaller batch or final evaluation was not needed yet), the output flushed and `os._exit`:
-    the exit status stays the run's without waiting for a compile whose program nothing needs."""
-    if not compiling():
-        sys.exit(status)
+def exit_now(status) -> None:
+    """Ends the process with `status` (as `sys.exit` takes it) at once, the output flushed:
+    `os._exit`, which does not wait for the `beside` compiles that still run (a run stopped
+    early, whose smaller batch or final evaluation nothing needs any more)."""
     code = 0 if status is None else status if isinstance(status, int) else 1
     if not isinstance(status, int | None):
         print(status, file=sys.stderr)

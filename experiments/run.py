@@ -35,7 +35,7 @@ from cemrl_jax.config import Config  # noqa: E402
 from experiments import rundir  # noqa: E402
 from experiments.checkpoints import read_run_config  # noqa: E402
 from experiments.checks import check_useful  # noqa: E402
-from experiments.compiling import exit_process  # noqa: E402
+from experiments.compiling import compiling, exit_now  # noqa: E402
 from experiments.driver import RunOptions  # noqa: E402
 from experiments.progress import quiet_libraries  # noqa: E402
 from experiments.runner import EXIT_USAGE, Runner  # noqa: E402
@@ -293,7 +293,10 @@ def main(argv: list[str] | None = None) -> None:
         status = 128 + signal.SIGINT
     except SystemExit as e:
         status = e.code
-    exit_process(status)  # not waiting for a background compile that nothing needs any more
+    if compiling():  # not waiting for a background compile that nothing needs any more
+        exit_now(status)
+    if status:
+        sys.exit(status)
 
 
 def _main(argv: list[str] | None) -> None:

@@ -12,7 +12,7 @@ import pytest
 CHILD = """
 import sys, time
 import jax, jax.numpy as jnp
-from experiments.compiling import beside, compiling, exit_process
+from experiments.compiling import beside, compiling, exit_now
 
 def chain(x):  # a program that takes seconds to compile
     for i in range(300):
@@ -23,7 +23,7 @@ beside("a long program", lambda: jax.jit(chain).lower(jnp.ones((64, 64))).compil
 time.sleep(0.5)
 print("compiling at exit:", compiling(), flush=True)
 if sys.argv[1] == "command line":
-    exit_process(143)  # as experiments.run ends a run stopped by SIGTERM
+    exit_now(143)  # as experiments.run ends a run stopped by SIGTERM
 """
 
 
