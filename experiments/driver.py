@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,6 +49,11 @@ def seed_generations_saved(slowest: int, finished: int, generation: int, total: 
     """The seed-generations that retiring `finished` seeds saves: the slowest running seed's
     generations to go (`generations_to_go`, `slowest` its steps) times `finished`."""
     return generations_to_go(slowest, generation, total) * finished
+
+
+def lag_generations(retire_lag: int, chunk: int) -> int:
+    """`retire_lag` in generations that a run can stop at: whole calls of `chunk` generations."""
+    return chunk * math.ceil(retire_lag / chunk)
 
 
 def worth_waiting(finished: int, running: list[int], generation: int, total: int,

@@ -50,6 +50,7 @@ from experiments.compiling import beside, compile_beside, compile_notice
 from experiments.driver import (
     RunOptions,
     SeedBatch,
+    lag_generations,
     make_driver,
     make_final_evaluation,
     row_shapes,
@@ -338,8 +339,8 @@ class Runner:
             return self._take_retiring() if self.generation >= self.retiring.at else step
         if not self._retiring_seeds:
             return step
-        chunk = self.options.chunk  # generations advance a call (`chunk`) at a time
-        lag = chunk * math.ceil(self.options.retire_lag / chunk) if self._compiles_beside else 0
+        options = self.options
+        lag = lag_generations(options.retire_lag, options.chunk) if self._compiles_beside else 0
         finished, saved = self.batch.finished_to_retire(
             self.total_steps, self.config.total_steps, self.generation,
             self.options.retire_saving, lag,

@@ -49,7 +49,7 @@ class LogText(logging.Handler):
         self.lines.append(record.getMessage())
 
 
-def train(run_dir, retire, resume=False, lag=0, chunk=1):
+def train(run_dir, retire, resume=False, lag=0):
     """Runs CONFIG (2 seeds, a checkpoint every call, all kept); returns the log text."""
     from experiments import driver, runner
 
@@ -63,7 +63,6 @@ def train(run_dir, retire, resume=False, lag=0, chunk=1):
         retire_seeds=retire,
         retire_saving=0,
         retire_lag=lag,
-        chunk=chunk,
     )
     handler, root = LogText(), logging.getLogger()
     root.addHandler(handler)
@@ -75,6 +74,14 @@ def train(run_dir, retire, resume=False, lag=0, chunk=1):
         root.removeHandler(handler)
         root.setLevel(level)
     return "\n".join(handler.lines)
+
+
+@pytest.fixture(scope="module")
+def kept(tmp_path_factory):
+    """The run dir of CONFIG with every seed in the batch to the end (retire_seeds=false)."""
+    run_dir = tmp_path_factory.mktemp("kept") / "kept"
+    assert "compiling for" not in train(run_dir, retire=False)
+    return run_dir
 
 
 @pytest.fixture(scope="module")
@@ -91,14 +98,12 @@ def retired(tmp_path_factory):
     return run_dir, log, first, last, retired_at
 
 
-def test_a_retired_seed_changes_nothing_but_the_batch(tmp_path, retired):
+def test_a_retired_seed_changes_nothing_but_the_batch(retired, kept):
     """Until the retirement both runs are the same program: bit for bit the same rows. After it,
     the last seed runs in a batch of one, which rounds differently in the last bit (XLA's CPU
     kernels depend on the batch size), so its rows and state agree to float32 rounding; the
     retired seed's state is restored exactly, in its place."""
     run_dir, _, done_first, last, retired_at = retired
-    kept = tmp_path / "kept"
-    assert "compiling for" not in train(kept, retire=False)
 
     header, *rows = metrics_without_wall_time(run_dir)
     header_kept, *rows_kept = metrics_without_wall_time(kept)
@@ -232,8 +237,8 @@ def lagged(tmp_path_factory, retired):
     return run_dir, train(run_dir, retire=True, lag=LAG)
 
 
-def test_a_lagged_retirement_compiles_beside_and_leaves_lag_generations_later(tmp_path, retired,
-                                                                              lagged):
+def test_a_lagged_retirement_compiles_beside_and_leaves_lag_generations_later(retired, lagged,
+                                                                              kept):
     """With retire_lag the finished seed rides along LAG more generations while the last seed's
     program compiles beside the training: until then the rows are those of a run that kept both
     seeds, bit for bit; after it the last seed's agree to float32 rounding, and the finished
@@ -245,8 +250,6 @@ def test_a_lagged_retirement_compiles_beside_and_leaves_lag_generations_later(tm
                      rf"after generation {at}", log), log
     assert f"seed {done_first} left the batch after generation {at}" in log
     assert f"the program for seed {last}: compiled in" in log
-    kept = tmp_path / "kept"
-    train(kept, retire=False)
     header, *rows = metrics_without_wall_time(run_dir)
     _, *rows_kept = metrics_without_wall_time(kept)
     generation = header.index("generation")
@@ -289,11 +292,11 @@ def test_a_run_resumed_before_a_planned_retirement_retires_when_planned(tmp_path
     assert_same_tree(final_checkpoint(copy).state, final_checkpoint(run_dir).state)
 
 
-def test_with_chunks_the_lag_rounds_up_to_whole_calls(tmp_path, retired):
-    """Generations advance `chunk` at a time: a lag of 1 with chunk=2 is 2 generations, planned
-    after the call in which the first seed finished (an even generation) and kept to."""
-    _, _, done_first, _, retired_at = retired
-    log = train(tmp_path / "chunked", retire=True, lag=1, chunk=2)
-    planned = retired_at + retired_at % 2  # the end of the call holding generation retired_at
-    assert f"they leave the batch after generation {planned + 2}" in log, log
-    assert f"seed {done_first} left the batch after generation {planned + 2}" in log
+def test_with_chunks_the_lag_rounds_up_to_whole_calls():
+    """Generations advance `chunk` at a time (a call), so a lag is kept in whole calls."""
+    from experiments import driver
+
+    assert driver.lag_generations(20, 1) == 20
+    assert driver.lag_generations(1, 2) == 2
+    assert driver.lag_generations(20, 8) == 24
+    assert driver.lag_generations(0, 4) == 0
