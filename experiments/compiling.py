@@ -100,19 +100,14 @@ def beside(what: str, compile_) -> concurrent.futures.Future:
         start = time.monotonic()
         try:
             compiled = compile_()
+            log.info(f"{what}: compiled in {time.monotonic() - start:.1f} s, beside the training")
+            future.set_result(compiled)
         except BaseException as e:  # re-raised where the program is needed
             future.set_exception(e)
-            return
-        log.info(f"{what}: compiled in {time.monotonic() - start:.1f} s, beside the training")
-        future.set_result(compiled)
-
-    def tracked() -> None:
-        try:
-            work()
         finally:
             _compiling.discard(thread)
 
-    thread = threading.Thread(target=tracked, name=f"compile {what}", daemon=True)
+    thread = threading.Thread(target=work, name=f"compile {what}", daemon=True)
     _compiling.add(thread)
     thread.start()
     return future

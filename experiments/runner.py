@@ -237,13 +237,7 @@ class Runner:
             init_time = time.monotonic() - start
             self._retire_restored()  # a resumed run whose fast seeds are done compiles for the rest
             step = self._lower()
-        retiring = self.restored_retirements.get("retiring")
-        finished = self._still_finished(retiring["seeds"]) if retiring else []
-        if finished and self._retiring_seeds and self._compiles_beside:
-            self._plan_retirement(finished, int(retiring["at"]))  # as planned before the stop
-        elif finished and self._retiring_seeds:
-            log.info(f"{self.batch.names(finished)} were to leave the batch after generation "
-                     f"{retiring['at']}; on several devices they leave by the rule (at once)")
+        self._replan_restored()
         step_time = time.monotonic() - start - init_time
         chunk = self.options.chunk
         parts = ([f"init {init_time:.1f} s"] if not self.resume else []) + [
@@ -324,6 +318,19 @@ class Runner:
                      f"{self.batch.names(staying)} alone")
             self.batch.retire(finished)
 
+    def _replan_restored(self) -> None:
+        """A resumed run's retirement planned before its checkpoint: planned again, to happen
+        after the same generation (on one device; on several the rule decides, at once)."""
+        retiring = self.restored_retirements.get("retiring")
+        finished = self._still_finished(retiring["seeds"]) if retiring else []
+        if not (finished and self._retiring_seeds):
+            return
+        if self._compiles_beside:
+            self._plan_retirement(finished, int(retiring["at"]))
+        else:
+            log.info(f"{self.batch.names(finished)} were to leave the batch after generation "
+                     f"{retiring['at']}; on several devices they leave by the rule (at once)")
+
     def _still_finished(self, seeds: list[int]) -> list[int]:
         """The indices of those of a checkpoint's `seeds` that have this run's budget (a resumed
         run may have a larger one)."""
@@ -339,24 +346,24 @@ class Runner:
             return self._take_retiring() if self.generation >= self.retiring.at else step
         if not self._retiring_seeds:
             return step
-        options = self.options
+        options, total = self.options, self.config.total_steps
         lag = lag_generations(options.retire_lag, options.chunk) if self._compiles_beside else 0
-        finished, saved = self.batch.finished_to_retire(
-            self.total_steps, self.config.total_steps, self.generation,
-            self.options.retire_saving, lag,
-        )
-        if not finished:
-            return step
-        leaving = self.batch.leaving(finished, self.total_steps, self.config.total_steps)
-        staying = self.batch.names(self.batch.running(finished))
         if lag:
-            at = self.generation + lag
-            log.info(f"{leaving}: compiling for {staying} alone beside the training; they leave "
-                     f"the batch after generation {at} (~{saved:.0f} seed-generations saved)")
-            self._plan_retirement(finished, at)
+            finished, saved = self.batch.finished_to_retire(
+                self.total_steps, total, self.generation, options.retire_saving, lag
+            )
+            if finished:
+                at = self.generation + lag
+                log.info(f"{self.batch.leaving(finished, self.total_steps, total)}: compiling for "
+                         f"{self.batch.names(self.batch.running(finished))} alone beside the "
+                         f"training; they leave the batch after generation {at} (~{saved:.0f} "
+                         "seed-generations saved)")
+                self._plan_retirement(finished, at)
             return step
-        log.info(f"{leaving}: compiling for {staying} alone (~{saved:.0f} seed-generations saved)")
-        self.batch.retire(finished)
+        if not self.batch.retire_finished(
+            self.total_steps, total, self.generation, options.retire_saving
+        ):
+            return step
         start = time.monotonic()
         with compile_notice("compiling for the remaining seeds", None) as notice:
             step = self._lower()
