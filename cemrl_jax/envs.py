@@ -344,6 +344,7 @@ class WarpPipeline:
 
         mj_model = copy.deepcopy(env.sys.mj_model)
         _copy_options(mj_model, env.sys.opt)
+        self.mj_model = mj_model  # the MjModel MuJoCo Warp steps (Brax's solver settings in)
         per_world = contacts_per_world or mjwarp_io._default_nconmax(mj_model)
         self.naconmax = per_world * max(1, worlds)
         model = mjx.put_model(mj_model, impl="warp", graph_mode=_graph_mode(graph_mode))
@@ -414,16 +415,17 @@ def _quaternion_slices(mj_model) -> tuple[int, ...]:
 def _graph_mode(name: str):
     """`warp.JaxCallableGraphMode` for a `warp_graph_mode` name; None (MJX's choice) for auto.
 
-    ValueError for a mode that captures CUDA graphs where JAX has no GPU, before anything
-    compiles (Warp would fail inside the first call)."""
+    ValueError for a mode in which Warp captures CUDA graphs where JAX has no GPU, before
+    anything compiles (Warp would fail inside the first call); `jax` leaves the capture to XLA,
+    which on a CPU means plain launches."""
     import warp
 
     if name == "auto":
         return None
-    if name != "none" and jax.default_backend() == "cpu":
+    if name not in ("none", "jax") and jax.default_backend() == "cpu":
         raise ValueError(
             f"warp_graph_mode={name} captures CUDA graphs, which needs a GPU (JAX runs on "
-            "cpu here); use warp_graph_mode=auto or none"
+            "cpu here); use warp_graph_mode=auto, none or jax"
         )
     return getattr(warp.JaxCallableGraphMode, name.upper())
 

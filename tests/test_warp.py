@@ -118,21 +118,24 @@ def test_cem_td3_trains_with_warp_physics_through_the_runner_s_driver():
 
 
 def test_the_graph_mode_reaches_warp_and_none_steps_as_mjx_s_choice_on_the_cpu():
-    """`warp_graph_mode` is the mode MuJoCo Warp's calls are built with; on a CPU, `none` plays
-    the same bits as `auto` (MJX's choice there, plain launches), and a mode that captures CUDA
-    graphs is refused when the environment is made, before anything compiles."""
+    """`warp_graph_mode` is the mode MuJoCo Warp's calls are built with; on a CPU, `none` and
+    `jax` play the same bits as `auto` (MJX's choice there: plain launches all three), and a
+    mode in which Warp captures CUDA graphs is refused when the environment is made, before
+    anything compiles."""
     import warp
 
     def hopper(mode):
         return make_env("hopper", "mjx", physics="warp", warp_worlds=2, warp_graph_mode=mode)
 
-    none = hopper("none")
+    none, in_xla = hopper("none"), hopper("jax")
     assert none._pipeline.model.opt._impl.graph_mode == warp.JaxCallableGraphMode.NONE
+    assert in_xla._pipeline.model.opt._impl.graph_mode == warp.JaxCallableGraphMode.JAX
     if jax.default_backend() == "cpu":
         with pytest.raises(ValueError, match="warp_graph_mode=warp_staged captures CUDA graphs"):
             hopper("warp_staged")
         auto = _play(hopper("auto"), 1, 2, 5)
         jax.tree.map(np.testing.assert_array_equal, _play(none, 1, 2, 5), auto)
+        jax.tree.map(np.testing.assert_array_equal, _play(in_xla, 1, 2, 5), auto)
     else:  # a GPU: the capturing modes are built as named
         staged = hopper("warp_staged")._pipeline.model.opt._impl.graph_mode
         assert staged == warp.JaxCallableGraphMode.WARP_STAGED
@@ -183,3 +186,30 @@ def test_physics_benchmark_times_each_graph_mode_against_mjx(monkeypatch, capsys
     assert "| hopper | 2 | 6 |" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="--graph-modes 'auto,cuda'"):
         physics.main(["--envs", "hopper", "--no-fidelity", "--graph-modes", "auto,cuda"])
+
+
+def test_native_warp_steps_the_model_an_environment_step_is_n_frames_of_them(monkeypatch):
+    """`benchmarks.physics --native`: the stepper advances every world by one physics step a
+    call (on a CPU plain launches, no JAX), and an environment step's time counts Brax's
+    `n_frames` (4 on hopper) of them: a stepper that did not step would not advance the time."""
+    from benchmarks import physics
+
+    env = make_env("hopper", "mjx", physics="warp", warp_worlds=2)
+    step, data = physics.native_stepper(env, 2, graph_conditional=False)
+    before = data.time.numpy().copy()
+    for _ in range(3):
+        step()
+    np.testing.assert_allclose(data.time.numpy() - before, 3 * env.sys.mj_model.opt.timestep)
+    qpos = data.qpos.numpy()
+    assert qpos.shape == (2, env.sys.mj_model.nq) and np.isfinite(qpos).all()
+    assert env._n_frames == 4
+    calls = []
+    real = physics.native_stepper
+
+    def counting(env_warp, batch, graph_conditional):
+        step, data = real(env_warp, batch, graph_conditional)
+        return (lambda: (calls.append(1), step())), data
+
+    monkeypatch.setattr(physics, "native_stepper", counting)
+    seconds = physics.native_step_seconds(env, 2, True, steps=2)
+    assert seconds > 0 and len(calls) == 10 + 3 * 2 * 4  # warm-up, then 3 runs of 2 env steps
