@@ -4,8 +4,8 @@ For each environment (Brax's own model and solver settings, `backend=mjx`):
 
 * `step_ms`: one vmapped `env.step` of `batch` worlds inside a `lax.scan`, for `physics=jax`
   and `physics=warp` in each `--graph-modes` (`--batches 20,200`: one seed's play batch, 10
-  actors and 10 evaluation episodes, and ten seeds'); `speedup` is MJX's step over the fastest
-  mode's;
+  actors and 10 evaluation episodes, and ten seeds'), and with `--fused` each mode again with
+  `warp_fuse_frames=true` (`_fused` columns); `speedup` is MJX's step over the fastest one's;
 * `--native`: MuJoCo Warp's own steps of the same model (an environment step is Brax's
   `n_frames` of them: 4 on hopper, 5 on ant), called from Warp with no JAX around them (on a GPU
   one CUDA graph a step, captured once and replayed): `warp_native_step_ms` runs the solver's
@@ -24,7 +24,7 @@ For each environment (Brax's own model and solver settings, `backend=mjx`):
 
     python -m benchmarks.physics --envs ant,hopper,halfcheetah,walker2d
     python -m benchmarks.physics --envs ant --no-fidelity --graph-modes auto,none  # times only
-    python -m benchmarks.physics --envs hopper --no-fidelity --graph-modes auto,jax --native
+    python -m benchmarks.physics --envs hopper --no-fidelity --graph-modes auto,jax --fused --native
 """
 
 from __future__ import annotations
@@ -152,17 +152,21 @@ def _one_step_diff(q, qd, want_q, want_qd):
 
 def compare(name: str, worlds: int, steps: int, batches, overrides: dict,
             converged: bool = False, fidelity: bool = True,
-            graph_modes: tuple[str, ...] = ("auto",), native: bool = False) -> list[dict]:
+            graph_modes: tuple[str, ...] = ("auto",), native: bool = False,
+            fused: bool = False) -> list[dict]:
     env_jax = make_env(name, "mjx", **overrides)
     warp_worlds = max((worlds, *batches))
+    variants = [(mode, fuse) for mode in graph_modes for fuse in ((False, True) if fused
+                                                                   else (False,))]
     env_warp, *others = [make_env(name, "mjx", physics="warp", warp_worlds=warp_worlds,
-                                  warp_graph_mode=mode, **overrides) for mode in graph_modes]
+                                  warp_graph_mode=mode, warp_fuse_frames=fuse, **overrides)
+                         for mode, fuse in variants]
     rows = fidelity_rows(name, env_jax, env_warp, worlds, steps, converged) if fidelity else []
     for batch in batches:
         row = {"env": name, "batch": batch, "jax_step_ms": 1e3 * env_step_seconds(env_jax, batch)}
-        for mode, env in zip(graph_modes, (env_warp, *others), strict=True):
-            column = "warp_step_ms" if mode == "auto" else f"warp_{mode}_step_ms"
-            row[column] = 1e3 * env_step_seconds(env, batch)
+        for (mode, fuse), env in zip(variants, (env_warp, *others), strict=True):
+            column = "warp" + ("" if mode == "auto" else f"_{mode}") + ("_fused" if fuse else "")
+            row[column + "_step_ms"] = 1e3 * env_step_seconds(env, batch)
         fastest = min(v for k, v in row.items() if k.startswith("warp"))
         if native:  # not candidates for the speedup: no JAX program can call them this way
             row["warp_native_step_ms"] = 1e3 * native_step_seconds(env_warp, batch, False)
@@ -220,6 +224,8 @@ def make_parser():
     parser.add_argument("--graph-modes", default="auto",
                         help="warp_graph_mode values to time, e.g. auto,none,warp_staged (the "
                              "first one also gives the state-difference rows)")
+    parser.add_argument("--fused", action="store_true",
+                        help="also time each graph mode with warp_fuse_frames=true")
     parser.add_argument("--native", action="store_true",
                         help="also time MuJoCo Warp's step called from Warp, without JAX")
     return parser
@@ -235,7 +241,7 @@ def main(argv=None):
     rows = []
     for name in args.envs.split(","):
         rows += compare(name, args.worlds, args.steps, batches, parse_overrides(args.set),
-                        args.converged, not args.no_fidelity, modes, args.native)
+                        args.converged, not args.no_fidelity, modes, args.native, args.fused)
     print(header())
     if not args.no_fidelity:
         print(table([r for r in rows if "worlds" in r],

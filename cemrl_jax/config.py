@@ -72,6 +72,9 @@ class Config:
     # buffers) | warp (replayed while the buffers keep their addresses) | warp_staged /
     # warp_staged_ex (through fixed staging buffers)
     warp_graph_mode: str = "auto"
+    # An environment step's n_frames physics steps (Brax's: 4 on hopper, 5 on ant) in one Warp
+    # call instead of one call each: the same kernels in the same order, fewer calls from JAX
+    warp_fuse_frames: bool = False
     # --- CEM ----------------------------------------------------------------------------------
     pop_size: int = 10  # individuals sampled per generation
     num_learners: int = 5  # the first num_learners individuals take TD3 gradient steps

@@ -195,13 +195,15 @@ def make_env(
     warp_graph_mode: str = "auto",
     linesearch: str = "auto",
     pg_loop: str = "auto",
+    warp_fuse_frames: bool = False,
 ) -> Env:
     """The raw environment `name` (a toy environment ignores `backend` and the solver).
 
     `solver_iterations` / `solver_ls_iterations` > 0 replace the MJX solver's iteration limits
     (`sys.opt.iterations` / `sys.opt.ls_iterations`); 0 keeps what Brax loads. `physics="warp"`
     steps it through MuJoCo Warp (see `use_warp`), with room for `warp_worlds` parallel worlds,
-    its kernels replayed as `warp_graph_mode` says (`cemrl_jax.config.WARP_GRAPH_MODES`).
+    its kernels replayed as `warp_graph_mode` says (`cemrl_jax.config.WARP_GRAPH_MODES`), an
+    environment step's `n_frames` physics steps in one Warp call if `warp_fuse_frames`.
     The solvers' loops, the same numbers either way (`cemrl_jax.solver_loops`): `linesearch`
     runs MJX's JAX line search as MJX's masked scan (`"scan"`) or a while loop (`"early_exit"`),
     `pg_loop` the generalized backend's projected-gradient loops as jaxopt's masked scans
@@ -232,7 +234,7 @@ def make_env(
             raise ValueError("solver_iterations/solver_ls_iterations apply to backend=mjx only")
         env.sys = env.sys.tree_replace(options)
     if physics == "warp":
-        use_warp(env, warp_worlds, warp_contacts_per_world, warp_graph_mode)
+        use_warp(env, warp_worlds, warp_contacts_per_world, warp_graph_mode, warp_fuse_frames)
     else:
         use_solver_loops(env, backend, linesearch, pg_loop)
     return env
@@ -264,6 +266,7 @@ def env_from_config(config) -> Env:
         config.warp_graph_mode,
         config.linesearch,
         config.pg_loop,
+        config.warp_fuse_frames,
     )
 
 
@@ -397,6 +400,58 @@ class WarpPipeline:
         data = mjx.step(self.model, self._with_fresh_shared(state.replace(ctrl=act)))
         return data.replace(**self._brax_fields(sys, data))
 
+    def step_frames(self, sys, state, act, frames: int):
+        """`frames` physics steps with the same `act` in one MuJoCo Warp call: what Brax's
+        `pipeline_step` computes with `frames` calls of `step`, the same kernels in the same
+        order (`warp_steps`)."""
+        data = warp_steps(frames)(self.model, self._with_fresh_shared(state.replace(ctrl=act)))
+        return data.replace(**self._brax_fields(sys, data))
+
+
+@functools.cache
+def warp_steps(n: int):
+    """MJX's MuJoCo Warp step (`mujoco.mjx.warp.forward.step`, vmappable like it) taking `n`
+    physics steps inside its one Warp call.
+
+    MJX wraps `mujoco_warp.step` in a shim (`_step_shim`) whose arguments are the model's and
+    the data's arrays, hundreds of them, and calls it through `warp.jax_callable`: on a GPU every
+    call runs Python (a ctypes callback that reads each buffer's address) before Warp launches
+    its graph, and Brax's `pipeline_step` calls it `n_frames` times an environment step. This
+    builds the same shim and JAX wrapper (MJX's code, with their globals rebound) whose
+    `mujoco_warp.step` runs `n` times: one call instead of `n`.
+    """
+    import types
+
+    from mujoco.mjx.warp import ffi, forward
+
+    class Repeated:  # what the rebound shim calls `mjwarp`: its `step` runs n times
+        def __getattr__(self, name):
+            return getattr(forward.mjwarp, name)
+
+        @staticmethod
+        def step(m, d):
+            for _ in range(n):
+                forward.mjwarp.step(m, d)
+
+    names = dict(vars(forward), mjwarp=Repeated())
+
+    def rebound(fn):
+        new = types.FunctionType(fn.__code__, names, fn.__name__, fn.__defaults__, fn.__closure__)
+        new.__annotations__ = fn.__annotations__  # the shim's types: Warp's FFI signature
+        return new
+
+    names["_step_shim"] = ffi.format_args_for_warp(rebound(forward._step_shim.__wrapped__))
+    step = jax.custom_batching.custom_vmap(
+        ffi.marshal_jax_warp_callable(rebound(forward._step_jax_impl))
+    )
+
+    @step.def_vmap
+    @ffi.marshal_custom_vmap
+    def _(unused_axis_size, is_batched, m, d):
+        return step(m, d), is_batched[1]
+
+    return step
+
 
 def _quaternion_slices(mj_model) -> tuple[int, ...]:
     """qpos offsets of the quaternions of free and ball joints."""
@@ -430,11 +485,19 @@ def _graph_mode(name: str):
     return getattr(warp.JaxCallableGraphMode, name.upper())
 
 
-def use_warp(env: Env, worlds: int, contacts_per_world: int = 0, graph_mode: str = "auto") -> Env:
-    """Makes the Brax MJX environment `env` step through MuJoCo Warp (in place; returns it)."""
+def use_warp(env: Env, worlds: int, contacts_per_world: int = 0, graph_mode: str = "auto",
+             fuse_frames: bool = False) -> Env:
+    """Makes the Brax MJX environment `env` step through MuJoCo Warp (in place; returns it);
+    `fuse_frames`: an environment step's `n_frames` physics steps in one Warp call, not one each
+    (`WarpPipeline.step_frames`)."""
     if not warp_available():
         raise ValueError(
             "physics='warp' needs the warp-lang package: pip install 'cemrl-jax[warp]'"
         )
-    env._pipeline = WarpPipeline(env, worlds, contacts_per_world, graph_mode)
+    pipeline = WarpPipeline(env, worlds, contacts_per_world, graph_mode)
+    env._pipeline = pipeline
+    if fuse_frames:  # Brax's pipeline_step, its n_frames steps in one call
+        env.pipeline_step = lambda state, action: pipeline.step_frames(
+            env.sys, state, action, env._n_frames
+        )
     return env

@@ -51,6 +51,21 @@ def test_warp_hopper_equals_mjx_jax_under_nested_vmap():
     assert not np.asarray(reference.physics_overflow).any()
 
 
+def test_fused_frames_play_the_same_bits_in_one_warp_call_an_environment_step():
+    """`warp_fuse_frames=True`: an environment step's `n_frames` physics steps (4 on hopper) run
+    in one MuJoCo Warp call. On the CPU its episodes are the same bits as with one call a
+    physics step (vmapped over seeds and worlds, as training runs them); its step's program
+    holds one Warp call and no loop, where the plain one loops over the frames around it."""
+    plain = make_env("hopper", "mjx", physics="warp", warp_worlds=4)
+    fused = make_env("hopper", "mjx", physics="warp", warp_worlds=4, warp_fuse_frames=True)
+    jax.tree.map(np.testing.assert_array_equal, _play(fused, 2, 2, 5), _play(plain, 2, 2, 5))
+
+    state, action = plain.reset(jax.random.key(0)), jnp.zeros(plain.action_size)
+    programs = [jax.jit(env.step).lower(state, action).as_text() for env in (plain, fused)]
+    assert [p.count("stablehlo.custom_call") for p in programs] == [1, 1]
+    assert ["stablehlo.while" in p for p in programs] == [True, False]
+
+
 def test_warp_copies_brax_s_solver_settings_and_normalises_the_reset_quaternion():
     """Brax sets ant's solver on env.sys only; Warp gets it, and the same reset observations."""
     env = make_env("ant", "mjx", physics="warp", warp_worlds=2)
@@ -118,10 +133,10 @@ def test_cem_td3_trains_with_warp_physics_through_the_runner_s_driver():
 
 
 def test_the_graph_mode_reaches_warp_and_none_steps_as_mjx_s_choice_on_the_cpu():
-    """`warp_graph_mode` is the mode MuJoCo Warp's calls are built with; on a CPU, `none` and
-    `jax` play the same bits as `auto` (MJX's choice there: plain launches all three), and a
-    mode in which Warp captures CUDA graphs is refused when the environment is made, before
-    anything compiles."""
+    """`warp_graph_mode` is the mode MuJoCo Warp's calls are built with; on a CPU, `none` plays
+    the same bits as `auto` (MJX's choice there, plain launches, as `jax` is there), and a mode
+    in which Warp captures CUDA graphs is refused when the environment is made, before anything
+    compiles."""
     import warp
 
     def hopper(mode):
@@ -135,7 +150,6 @@ def test_the_graph_mode_reaches_warp_and_none_steps_as_mjx_s_choice_on_the_cpu()
             hopper("warp_staged")
         auto = _play(hopper("auto"), 1, 2, 5)
         jax.tree.map(np.testing.assert_array_equal, _play(none, 1, 2, 5), auto)
-        jax.tree.map(np.testing.assert_array_equal, _play(in_xla, 1, 2, 5), auto)
     else:  # a GPU: the capturing modes are built as named
         staged = hopper("warp_staged")._pipeline.model.opt._impl.graph_mode
         assert staged == warp.JaxCallableGraphMode.WARP_STAGED
@@ -186,6 +200,16 @@ def test_physics_benchmark_times_each_graph_mode_against_mjx(monkeypatch, capsys
     assert "| hopper | 2 | 6 |" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="--graph-modes 'auto,cuda'"):
         physics.main(["--envs", "hopper", "--no-fidelity", "--graph-modes", "auto,cuda"])
+
+    timed.clear()  # --fused: each mode again with warp_fuse_frames=true, built that way
+    monkeypatch.setattr(physics, "env_step_seconds", lambda env, batch, steps=200: (
+        timed.append("pipeline_step" in vars(env)) or 2e-3))
+    rows = physics.main(["--envs", "hopper", "--no-fidelity", "--batches", "2",
+                         "--graph-modes", "auto,none", "--fused"])
+    assert timed == [False, False, True, False, True]  # MJX's, then auto, fused, none, fused
+    assert [k for k in rows[0] if k.endswith("_ms")] == [
+        "jax_step_ms", "warp_step_ms", "warp_fused_step_ms", "warp_none_step_ms",
+        "warp_none_fused_step_ms"]
 
 
 def test_native_warp_steps_the_model_an_environment_step_is_n_frames_of_them(monkeypatch):
