@@ -4,14 +4,9 @@ For each environment (Brax's own model and solver settings, `backend=mjx`):
 
 * `step_ms`: one vmapped `env.step` of `batch` worlds inside a `lax.scan`, for `physics=jax`
   and `physics=warp` in each `--graph-modes` (`--batches 20,200`: one seed's play batch, 10
-  actors and 10 evaluation episodes, and ten seeds'), and with `--fused` each mode again with
-  `warp_fuse_frames=true` (`_fused` columns); `speedup` is MJX's step over the fastest one's;
-* `--native`: MuJoCo Warp's own steps of the same model (an environment step is Brax's
-  `n_frames` of them: 4 on hopper, 5 on ant), called from Warp with no JAX around them (on a GPU
-  one CUDA graph a step, captured once and replayed): `warp_native_step_ms` runs the solver's
-  iterations as MJX's call does (all of them: no CUDA graph conditional), `warp_native_cond_`
-  as MuJoCo Warp alone does (a graph conditional loop that ends once every world converged).
-  What is left of `warp_step_ms` beyond them is the price of calling Warp from JAX;
+  actors and 10 evaluation episodes, and ten seeds'), and with `--unfused` each mode again with
+  `warp_fuse_frames=false` (`_unfused` columns: one Warp call a physics step, not an environment
+  step's `n_frames` in one); `speedup` is MJX's step over the fastest one's;
 * teacher-forced one-step difference: MJX's JAX physics plays `--steps` steps from `--worlds`
   resets with uniform random actions; from every visited state (qpos, qvel and the solver's warm
   start) MuJoCo Warp takes the same step, and its next qpos/qvel are compared with MJX's. The
@@ -24,19 +19,16 @@ For each environment (Brax's own model and solver settings, `backend=mjx`):
 
     python -m benchmarks.physics --envs ant,hopper,halfcheetah,walker2d
     python -m benchmarks.physics --envs ant --no-fidelity --graph-modes auto,none  # times only
-    python -m benchmarks.physics --envs hopper --no-fidelity --graph-modes auto,jax --fused --native
+    python -m benchmarks.physics --envs hopper --no-fidelity --batches 20,100 --unfused
 """
 
 from __future__ import annotations
-
-import time
 
 import jax
 import numpy as np
 
 from benchmarks.common import (
     benchmark_parser,
-    exclusive,
     header,
     locked_call,
     parse_overrides,
@@ -100,48 +92,6 @@ def free_running(env, keys, actions):
     return locked_call(jax.jit(run), keys, actions)
 
 
-def native_stepper(env_warp, batch: int, graph_conditional: bool):
-    """(step, data): MuJoCo Warp stepping `env_warp`'s model at `batch` worlds from Warp itself,
-    ctrl fixed at uniform random values; on a GPU `step()` replays one CUDA graph of the step."""
-    import warp as wp
-    from mujoco.mjx.third_party import mujoco_warp as mjw
-
-    pipeline = env_warp._pipeline  # a WarpPipeline: the MjModel with Brax's solver settings
-    model = mjw.put_model(pipeline.mj_model)
-    model.opt.graph_conditional = graph_conditional
-    data = mjw.make_data(pipeline.mj_model, nworld=batch, naconmax=pipeline.naconmax)
-    rng = np.random.default_rng(0)
-    data.ctrl.assign(rng.uniform(-1, 1, (batch, pipeline.mj_model.nu)).astype(np.float32))
-    mjw.step(model, data)  # loads (or compiles) the kernels outside any capture
-    if not wp.get_device().is_cuda:
-        return (lambda: mjw.step(model, data)), data
-    with wp.ScopedCapture() as capture:
-        mjw.step(model, data)
-    return (lambda: wp.capture_launch(capture.graph)), data
-
-
-def native_step_seconds(env_warp, batch: int, graph_conditional: bool,
-                        steps: int = 200) -> float:
-    """Seconds per environment step (Brax's `n_frames` physics steps) of `native_stepper`, the
-    median of 3 runs of `steps` environment steps."""
-    import warp as wp
-
-    step, _ = native_stepper(env_warp, batch, graph_conditional)
-    steps *= env_warp._n_frames
-    times = []
-    with exclusive():
-        for _ in range(10):
-            step()
-        wp.synchronize()
-        for _ in range(3):
-            start = time.perf_counter()
-            for _ in range(steps):
-                step()
-            wp.synchronize()
-            times.append((time.perf_counter() - start) / steps * env_warp._n_frames)
-    return float(np.median(times))
-
-
 def _one_step_diff(q, qd, want_q, want_qd):
     """Largest |difference| per state [steps, worlds]: qpos, qvel, qvel over max(1, |qvel|)."""
     dq = np.abs(np.asarray(q) - np.asarray(want_q)).max(axis=-1)
@@ -152,12 +102,11 @@ def _one_step_diff(q, qd, want_q, want_qd):
 
 def compare(name: str, worlds: int, steps: int, batches, overrides: dict,
             converged: bool = False, fidelity: bool = True,
-            graph_modes: tuple[str, ...] = ("auto",), native: bool = False,
-            fused: bool = False) -> list[dict]:
+            graph_modes: tuple[str, ...] = ("auto",), unfused: bool = False) -> list[dict]:
     env_jax = make_env(name, "mjx", **overrides)
     warp_worlds = max((worlds, *batches))
-    variants = [(mode, fuse) for mode in graph_modes for fuse in ((False, True) if fused
-                                                                   else (False,))]
+    variants = [(mode, fuse) for mode in graph_modes for fuse in ((True, False) if unfused
+                                                                   else (True,))]
     env_warp, *others = [make_env(name, "mjx", physics="warp", warp_worlds=warp_worlds,
                                   warp_graph_mode=mode, warp_fuse_frames=fuse, **overrides)
                          for mode, fuse in variants]
@@ -165,12 +114,9 @@ def compare(name: str, worlds: int, steps: int, batches, overrides: dict,
     for batch in batches:
         row = {"env": name, "batch": batch, "jax_step_ms": 1e3 * env_step_seconds(env_jax, batch)}
         for (mode, fuse), env in zip(variants, (env_warp, *others), strict=True):
-            column = "warp" + ("" if mode == "auto" else f"_{mode}") + ("_fused" if fuse else "")
+            column = "warp" + ("" if mode == "auto" else f"_{mode}") + ("" if fuse else "_unfused")
             row[column + "_step_ms"] = 1e3 * env_step_seconds(env, batch)
         fastest = min(v for k, v in row.items() if k.startswith("warp"))
-        if native:  # not candidates for the speedup: no JAX program can call them this way
-            row["warp_native_step_ms"] = 1e3 * native_step_seconds(env_warp, batch, False)
-            row["warp_native_cond_step_ms"] = 1e3 * native_step_seconds(env_warp, batch, True)
         rows.append({**row, "speedup": row["jax_step_ms"] / fastest})
     for row in rows:
         print(row, flush=True)
@@ -224,10 +170,8 @@ def make_parser():
     parser.add_argument("--graph-modes", default="auto",
                         help="warp_graph_mode values to time, e.g. auto,none,warp_staged (the "
                              "first one also gives the state-difference rows)")
-    parser.add_argument("--fused", action="store_true",
-                        help="also time each graph mode with warp_fuse_frames=true")
-    parser.add_argument("--native", action="store_true",
-                        help="also time MuJoCo Warp's step called from Warp, without JAX")
+    parser.add_argument("--unfused", action="store_true",
+                        help="also time each graph mode with warp_fuse_frames=false")
     return parser
 
 
@@ -241,7 +185,7 @@ def main(argv=None):
     rows = []
     for name in args.envs.split(","):
         rows += compare(name, args.worlds, args.steps, batches, parse_overrides(args.set),
-                        args.converged, not args.no_fidelity, modes, args.native, args.fused)
+                        args.converged, not args.no_fidelity, modes, args.unfused)
     print(header())
     if not args.no_fidelity:
         print(table([r for r in rows if "worlds" in r],

@@ -19,9 +19,10 @@ from typing import Any
 BACKENDS = ("mjx", "generalized", "positional", "spring")  # Brax's physics pipelines
 PHYSICS = ("jax", "warp")  # MJX's implementations: its JAX code, or MuJoCo Warp
 # How MuJoCo Warp replays its kernels (warp.JaxCallableGraphMode): auto = MJX's choice (a CUDA
-# graph captured by Warp on a GPU, plain launches on a CPU); jax = XLA captures Warp's kernels
-# into its own command buffer (plain launches on a CPU); the others need a GPU but none.
-WARP_GRAPH_MODES = ("auto", "none", "jax", "warp", "warp_staged", "warp_staged_ex")
+# graph captured by Warp on a GPU, plain launches on a CPU); the others need a GPU but none.
+# (Warp's `jax` mode, XLA capturing Warp's kernels into its own graph, fails on an H200:
+# CUDA_ERROR_NOT_SUPPORTED adding Warp's graph as a child node; benchmarks/RESULTS.md.)
+WARP_GRAPH_MODES = ("auto", "none", "warp", "warp_staged", "warp_staged_ex")
 # How the physics solvers run their loops (cemrl_jax.solver_loops), the same results either way:
 # MJX's line search and the generalized backend's projected gradient (its iterations and line
 # search); early_exit stops once no world of the batch is still iterating.
@@ -68,13 +69,13 @@ class Config:
     physics: str = "jax"
     warp_worlds: int = 0  # parallel worlds MuJoCo Warp sizes its buffers for; 0 = one seed's batch
     warp_contacts_per_world: int = 0  # contact slots per world; 0 = MuJoCo Warp's guess (48 on ant)
-    # CUDA graphs of MuJoCo Warp: auto (MJX's: warp on a GPU) | none | jax (inside XLA's command
-    # buffers) | warp (replayed while the buffers keep their addresses) | warp_staged /
-    # warp_staged_ex (through fixed staging buffers)
+    # CUDA graphs of MuJoCo Warp: auto (MJX's: warp on a GPU) | none | warp (replayed while the
+    # buffers keep their addresses) | warp_staged / warp_staged_ex (through fixed staging buffers)
     warp_graph_mode: str = "auto"
     # An environment step's n_frames physics steps (Brax's: 4 on hopper, 5 on ant) in one Warp
-    # call instead of one call each: the same kernels in the same order, fewer calls from JAX
-    warp_fuse_frames: bool = False
+    # call instead of one call each: the same kernels in the same order (the same bits on CPU),
+    # 10-13% off hopper's step on an H200; false = one call a physics step, as MJX's step
+    warp_fuse_frames: bool = True
     # --- CEM ----------------------------------------------------------------------------------
     pop_size: int = 10  # individuals sampled per generation
     num_learners: int = 5  # the first num_learners individuals take TD3 gradient steps

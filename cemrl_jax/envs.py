@@ -195,7 +195,7 @@ def make_env(
     warp_graph_mode: str = "auto",
     linesearch: str = "auto",
     pg_loop: str = "auto",
-    warp_fuse_frames: bool = False,
+    warp_fuse_frames: bool = True,
 ) -> Env:
     """The raw environment `name` (a toy environment ignores `backend` and the solver).
 
@@ -203,7 +203,8 @@ def make_env(
     (`sys.opt.iterations` / `sys.opt.ls_iterations`); 0 keeps what Brax loads. `physics="warp"`
     steps it through MuJoCo Warp (see `use_warp`), with room for `warp_worlds` parallel worlds,
     its kernels replayed as `warp_graph_mode` says (`cemrl_jax.config.WARP_GRAPH_MODES`), an
-    environment step's `n_frames` physics steps in one Warp call if `warp_fuse_frames`.
+    environment step's `n_frames` physics steps in one Warp call if `warp_fuse_frames` (else one
+    call each, as Brax's pipeline makes them).
     The solvers' loops, the same numbers either way (`cemrl_jax.solver_loops`): `linesearch`
     runs MJX's JAX line search as MJX's masked scan (`"scan"`) or a while loop (`"early_exit"`),
     `pg_loop` the generalized backend's projected-gradient loops as jaxopt's masked scans
@@ -347,7 +348,6 @@ class WarpPipeline:
 
         mj_model = copy.deepcopy(env.sys.mj_model)
         _copy_options(mj_model, env.sys.opt)
-        self.mj_model = mj_model  # the MjModel MuJoCo Warp steps (Brax's solver settings in)
         per_world = contacts_per_world or mjwarp_io._default_nconmax(mj_model)
         self.naconmax = per_world * max(1, worlds)
         model = mjx.put_model(mj_model, impl="warp", graph_mode=_graph_mode(graph_mode))
@@ -470,23 +470,22 @@ def _quaternion_slices(mj_model) -> tuple[int, ...]:
 def _graph_mode(name: str):
     """`warp.JaxCallableGraphMode` for a `warp_graph_mode` name; None (MJX's choice) for auto.
 
-    ValueError for a mode in which Warp captures CUDA graphs where JAX has no GPU, before
-    anything compiles (Warp would fail inside the first call); `jax` leaves the capture to XLA,
-    which on a CPU means plain launches."""
+    ValueError for a mode that captures CUDA graphs where JAX has no GPU, before anything
+    compiles (Warp would fail inside the first call)."""
     import warp
 
     if name == "auto":
         return None
-    if name not in ("none", "jax") and jax.default_backend() == "cpu":
+    if name != "none" and jax.default_backend() == "cpu":
         raise ValueError(
             f"warp_graph_mode={name} captures CUDA graphs, which needs a GPU (JAX runs on "
-            "cpu here); use warp_graph_mode=auto, none or jax"
+            "cpu here); use warp_graph_mode=auto or none"
         )
     return getattr(warp.JaxCallableGraphMode, name.upper())
 
 
 def use_warp(env: Env, worlds: int, contacts_per_world: int = 0, graph_mode: str = "auto",
-             fuse_frames: bool = False) -> Env:
+             fuse_frames: bool = True) -> Env:
     """Makes the Brax MJX environment `env` step through MuJoCo Warp (in place; returns it);
     `fuse_frames`: an environment step's `n_frames` physics steps in one Warp call, not one each
     (`WarpPipeline.step_frames`)."""

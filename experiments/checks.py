@@ -19,7 +19,7 @@ PHYSICS_OPTIONS = {
     "warp_worlds": 0,
     "warp_contacts_per_world": 0,
     "warp_graph_mode": "auto",
-    "warp_fuse_frames": False,
+    "warp_fuse_frames": True,
     "linesearch": "auto",
     "pg_loop": "auto",
 }

@@ -52,12 +52,12 @@ def test_warp_hopper_equals_mjx_jax_under_nested_vmap():
 
 
 def test_fused_frames_play_the_same_bits_in_one_warp_call_an_environment_step():
-    """`warp_fuse_frames=True`: an environment step's `n_frames` physics steps (4 on hopper) run
-    in one MuJoCo Warp call. On the CPU its episodes are the same bits as with one call a
-    physics step (vmapped over seeds and worlds, as training runs them); its step's program
-    holds one Warp call and no loop, where the plain one loops over the frames around it."""
-    plain = make_env("hopper", "mjx", physics="warp", warp_worlds=4)
-    fused = make_env("hopper", "mjx", physics="warp", warp_worlds=4, warp_fuse_frames=True)
+    """`warp_fuse_frames` (the default): an environment step's `n_frames` physics steps (4 on
+    hopper) run in one MuJoCo Warp call. On the CPU its episodes are the same bits as with one
+    call a physics step (vmapped over seeds and worlds, as training runs them); its step's
+    program holds one Warp call and no loop, where the plain one loops over the frames."""
+    plain = make_env("hopper", "mjx", physics="warp", warp_worlds=4, warp_fuse_frames=False)
+    fused = make_env("hopper", "mjx", physics="warp", warp_worlds=4)
     jax.tree.map(np.testing.assert_array_equal, _play(fused, 2, 2, 5), _play(plain, 2, 2, 5))
 
     state, action = plain.reset(jax.random.key(0)), jnp.zeros(plain.action_size)
@@ -134,17 +134,15 @@ def test_cem_td3_trains_with_warp_physics_through_the_runner_s_driver():
 
 def test_the_graph_mode_reaches_warp_and_none_steps_as_mjx_s_choice_on_the_cpu():
     """`warp_graph_mode` is the mode MuJoCo Warp's calls are built with; on a CPU, `none` plays
-    the same bits as `auto` (MJX's choice there, plain launches, as `jax` is there), and a mode
-    in which Warp captures CUDA graphs is refused when the environment is made, before anything
-    compiles."""
+    the same bits as `auto` (MJX's choice there, plain launches), and a mode that captures CUDA
+    graphs is refused when the environment is made, before anything compiles."""
     import warp
 
     def hopper(mode):
         return make_env("hopper", "mjx", physics="warp", warp_worlds=2, warp_graph_mode=mode)
 
-    none, in_xla = hopper("none"), hopper("jax")
+    none = hopper("none")
     assert none._pipeline.model.opt._impl.graph_mode == warp.JaxCallableGraphMode.NONE
-    assert in_xla._pipeline.model.opt._impl.graph_mode == warp.JaxCallableGraphMode.JAX
     if jax.default_backend() == "cpu":
         with pytest.raises(ValueError, match="warp_graph_mode=warp_staged captures CUDA graphs"):
             hopper("warp_staged")
@@ -201,39 +199,12 @@ def test_physics_benchmark_times_each_graph_mode_against_mjx(monkeypatch, capsys
     with pytest.raises(SystemExit, match="--graph-modes 'auto,cuda'"):
         physics.main(["--envs", "hopper", "--no-fidelity", "--graph-modes", "auto,cuda"])
 
-    timed.clear()  # --fused: each mode again with warp_fuse_frames=true, built that way
+    timed.clear()  # --unfused: each mode again with warp_fuse_frames=false, built that way
     monkeypatch.setattr(physics, "env_step_seconds", lambda env, batch, steps=200: (
         timed.append("pipeline_step" in vars(env)) or 2e-3))
     rows = physics.main(["--envs", "hopper", "--no-fidelity", "--batches", "2",
-                         "--graph-modes", "auto,none", "--fused"])
-    assert timed == [False, False, True, False, True]  # MJX's, then auto, fused, none, fused
+                         "--graph-modes", "auto,none", "--unfused"])
+    assert timed == [False, True, False, True, False]  # MJX's, then auto, unfused, none, unfused
     assert [k for k in rows[0] if k.endswith("_ms")] == [
-        "jax_step_ms", "warp_step_ms", "warp_fused_step_ms", "warp_none_step_ms",
-        "warp_none_fused_step_ms"]
-
-
-def test_native_warp_steps_the_model_an_environment_step_is_n_frames_of_them(monkeypatch):
-    """`benchmarks.physics --native`: the stepper advances every world by one physics step a
-    call (on a CPU plain launches, no JAX), and an environment step's time counts Brax's
-    `n_frames` (4 on hopper) of them: a stepper that did not step would not advance the time."""
-    from benchmarks import physics
-
-    env = make_env("hopper", "mjx", physics="warp", warp_worlds=2)
-    step, data = physics.native_stepper(env, 2, graph_conditional=False)
-    before = data.time.numpy().copy()
-    for _ in range(3):
-        step()
-    np.testing.assert_allclose(data.time.numpy() - before, 3 * env.sys.mj_model.opt.timestep)
-    qpos = data.qpos.numpy()
-    assert qpos.shape == (2, env.sys.mj_model.nq) and np.isfinite(qpos).all()
-    assert env._n_frames == 4
-    calls = []
-    real = physics.native_stepper
-
-    def counting(env_warp, batch, graph_conditional):
-        step, data = real(env_warp, batch, graph_conditional)
-        return (lambda: (calls.append(1), step())), data
-
-    monkeypatch.setattr(physics, "native_stepper", counting)
-    seconds = physics.native_step_seconds(env, 2, True, steps=2)
-    assert seconds > 0 and len(calls) == 10 + 3 * 2 * 4  # warm-up, then 3 runs of 2 env steps
+        "jax_step_ms", "warp_step_ms", "warp_unfused_step_ms", "warp_none_step_ms",
+        "warp_none_unfused_step_ms"]
