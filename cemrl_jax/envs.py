@@ -418,7 +418,8 @@ def warp_steps(n: int):
     call runs Python (a ctypes callback that reads each buffer's address) before Warp launches
     its graph, and Brax's `pipeline_step` calls it `n_frames` times an environment step. This
     builds the same shim and JAX wrapper (MJX's code, with their globals rebound) whose
-    `mujoco_warp.step` runs `n` times: one call instead of `n`.
+    `mujoco_warp.step` runs `n` times: one call instead of `n`. It reads MJX's private names
+    (mujoco-mjx is pinned); `tests/test_warp.py` holds it to the unfused step, bit for bit.
     """
     import types
 
