@@ -105,8 +105,8 @@ def compare(name: str, worlds: int, steps: int, batches, overrides: dict,
             graph_modes: tuple[str, ...] = ("auto",), unfused: bool = False) -> list[dict]:
     env_jax = make_env(name, "mjx", **overrides)
     warp_worlds = max((worlds, *batches))
-    variants = [(mode, fuse) for mode in graph_modes for fuse in ((True, False) if unfused
-                                                                   else (True,))]
+    fusions = (True, False) if unfused else (True,)
+    variants = [(mode, fuse) for mode in graph_modes for fuse in fusions]
     env_warp, *others = [make_env(name, "mjx", physics="warp", warp_worlds=warp_worlds,
                                   warp_graph_mode=mode, warp_fuse_frames=fuse, **overrides)
                          for mode, fuse in variants]
