@@ -395,16 +395,16 @@ class WarpPipeline:
         return MjxState(contact=None, **self._brax_fields(sys, data), **data.__dict__)
 
     def step(self, sys, state, act, unused_debug=False):
-        from mujoco import mjx
-
-        data = mjx.step(self.model, self._with_fresh_shared(state.replace(ctrl=act)))
-        return data.replace(**self._brax_fields(sys, data))
+        return self.step_frames(sys, state, act, 1)
 
     def step_frames(self, sys, state, act, frames: int):
         """`frames` physics steps with the same `act` in one MuJoCo Warp call: what Brax's
-        `pipeline_step` computes with `frames` calls of `step`, the same kernels in the same
-        order (`warp_steps`)."""
-        data = warp_steps(frames)(self.model, self._with_fresh_shared(state.replace(ctrl=act)))
+        `pipeline_step` computes with `frames` calls of `step` (MJX's step), the same kernels in
+        the same order (`warp_steps`)."""
+        from mujoco import mjx
+
+        physics_step = mjx.step if frames == 1 else warp_steps(frames)
+        data = physics_step(self.model, self._with_fresh_shared(state.replace(ctrl=act)))
         return data.replace(**self._brax_fields(sys, data))
 
 
