@@ -38,7 +38,9 @@ import yaml
 RUN_FILES = ("config.yaml", "metrics.csv")
 EXIT_USAGE, EXIT_IO = 2, 4
 # Config keys that never change what is computed (beyond float rounding): not a reason to split.
-SAME_RESULTS = ("loop_unroll", "flat_optimizer", "presample_draws", "max_generations")
+SAME_RESULTS = (
+    "loop_unroll", "flat_optimizer", "presample_draws", "max_generations", "warp_fuse_frames",
+)
 
 
 @dataclasses.dataclass
