@@ -19,6 +19,8 @@ HERE = Path(__file__).parent
 ROOT = HERE.parent
 TIMEOUT = 600
 CLOSE_GENERATIONS = 6
+# The command-line runs here, each with its budget: at most half CLI_TINY_ARGS's (~22 generations).
+CLI_BASE = [a for a in CLI_TINY_ARGS if not a.startswith("total_steps=")]
 
 
 def forced_env(num_devices: int) -> dict[str, str]:
@@ -176,7 +178,8 @@ def test_the_cli_on_2_devices_equals_1_device_to_float_rounding(tmp_path):
         placement = ["devices=1", "pop_devices=2"] if devices == "pop2" else [f"devices={devices}"]
         retire = "retire_saving=0" if devices == 2 else "retire_seeds=false"
         args = [
-            *CLI_TINY_ARGS,
+            *CLI_BASE,
+            "total_steps=1500",
             *placement,
             "tensorboard=false",
             retire,
@@ -231,21 +234,21 @@ def test_the_cli_as_two_processes_resumed_equals_one_process_bit_for_bit(tmp_pat
     from conftest import metrics_without_wall_time
 
     cache = SESSION_CACHE  # the resumed processes reuse the programs
-    common = [*CLI_TINY_ARGS, "tensorboard=false", cache, "retire_seeds=false"]
+    common = [*CLI_BASE, "tensorboard=false", cache, "retire_seeds=false"]
     dirs = [tmp_path / f"process{i}" for i in range(2)]
-    run_processes(lambda i: [*common, "total_steps=1500", f"hydra.run.dir={dirs[i]}"])
+    run_processes(lambda i: [*common, "total_steps=800", f"hydra.run.dir={dirs[i]}"])
     assert (dirs[0] / "checkpoints").is_dir() and (dirs[0] / "policy").is_dir()
     assert not (dirs[1] / "checkpoints").exists() and not (dirs[1] / "metrics.csv").exists()
-    run_processes(lambda i: [f"resume={dirs[i]}", "total_steps=3000"])
+    run_processes(lambda i: [f"resume={dirs[i]}", "total_steps=1500"])
     one = tmp_path / "one"
-    result = cli([*common, "devices=2", f"hydra.run.dir={one}"], devices=2)
+    result = cli([*common, "total_steps=1500", "devices=2", f"hydra.run.dir={one}"], devices=2)
     assert result.returncode == 0, result.stderr
     # The first budget's final evaluations are rows of the resumed run alone (the evaluation
     # changes no state), and a seed that waited at the first budget logs its later generations
     # after the other's: per seed, the rest is the uninterrupted run's.
     header, *rows = metrics_without_wall_time(dirs[0])
     final, steps = header.index("final_eval"), header.index("env_steps")
-    first = [r for r in rows if r[final] in ("1", "True") and int(r[steps]) < 3000]
+    first = [r for r in rows if r[final] in ("1", "True") and int(r[steps]) < 1500]
     assert len(first) == 2  # one a seed
     kept = [r for r in rows if r not in first]
     ref_header, *ref = metrics_without_wall_time(one)

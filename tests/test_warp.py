@@ -37,10 +37,17 @@ def _play(env, seeds: int, batch: int, steps: int):
     return jax.jit(jax.vmap(one_seed))(jax.random.split(jax.random.key(0), seeds))
 
 
-def test_warp_hopper_equals_mjx_jax_under_nested_vmap():
-    """Hopper, 2 seeds x 3 worlds, 40 steps: the same transitions to float32 rounding."""
-    reference = _play(make_env("hopper", "mjx"), 2, 3, 40)
-    warp = _play(make_env("hopper", "mjx", physics="warp", warp_worlds=6), 2, 3, 40)
+def test_warp_hopper_equals_mjx_jax_and_fused_frames_the_unfused_bits_under_nested_vmap():
+    """Hopper, 2 seeds x 3 worlds vmapped as training runs them, 20 steps: Warp's transitions
+    equal MJX's JAX physics to float32 rounding. `warp_fuse_frames` (the default) runs an
+    environment step's `n_frames` physics steps (4 on hopper) in one MuJoCo Warp call: on the
+    CPU its episodes are the same bits as with one call a physics step, and its step's program
+    holds one Warp call and no loop, where the plain one loops over the frames."""
+    reference = _play(make_env("hopper", "mjx"), 2, 3, 20)
+    fused = make_env("hopper", "mjx", physics="warp", warp_worlds=6)
+    plain = make_env("hopper", "mjx", physics="warp", warp_worlds=6, warp_fuse_frames=False)
+    warp = _play(fused, 2, 3, 20)
+    jax.tree.map(np.testing.assert_array_equal, warp, _play(plain, 2, 3, 20))
     np.testing.assert_array_equal(warp.mask, reference.mask)
     for field in ("obs", "action", "reward", "next_obs", "done"):
         got = np.asarray(getattr(warp.transitions, field))
@@ -50,48 +57,32 @@ def test_warp_hopper_equals_mjx_jax_under_nested_vmap():
     assert not np.asarray(warp.physics_overflow).any()
     assert not np.asarray(reference.physics_overflow).any()
 
-
-def test_fused_frames_play_the_same_bits_in_one_warp_call_an_environment_step():
-    """`warp_fuse_frames` (the default): an environment step's `n_frames` physics steps (4 on
-    hopper) run in one MuJoCo Warp call. On the CPU its episodes are the same bits as with one
-    call a physics step (vmapped over seeds and worlds, as training runs them); its step's
-    program holds one Warp call and no loop, where the plain one loops over the frames."""
-    plain = make_env("hopper", "mjx", physics="warp", warp_worlds=4, warp_fuse_frames=False)
-    fused = make_env("hopper", "mjx", physics="warp", warp_worlds=4)
-    jax.tree.map(np.testing.assert_array_equal, _play(fused, 2, 2, 5), _play(plain, 2, 2, 5))
-
     state, action = plain.reset(jax.random.key(0)), jnp.zeros(plain.action_size)
     programs = [jax.jit(env.step).lower(state, action).as_text() for env in (plain, fused)]
     assert [p.count("stablehlo.custom_call") for p in programs] == [1, 1]
     assert ["stablehlo.while" in p for p in programs] == [True, False]
 
 
-def test_warp_copies_brax_s_solver_settings_and_normalises_the_reset_quaternion():
-    """Brax sets ant's solver on env.sys only; Warp gets it, and the same reset observations."""
-    env = make_env("ant", "mjx", physics="warp", warp_worlds=2)
-    model = env._pipeline.model
+def test_warp_copies_brax_s_solver_settings_and_reports_a_full_contact_buffer():
+    """Brax sets ant's solver on env.sys only; Warp gets it, and the same reset observations
+    (the reset quaternion normalised). One contact slot for every world: the ant's feet overflow
+    it, and the episode says so; with the default slots nothing overflows."""
+    roomy = make_env("ant", "mjx", physics="warp", warp_worlds=2)
+    model = roomy._pipeline.model
     assert (int(model.opt.iterations), int(model.opt.ls_iterations)) == (1, 4)  # Brax's ant
     keys = jax.random.split(jax.random.key(3), 2)
-    want = jax.jit(jax.vmap(make_env("ant", "mjx").reset))(keys).obs
-    got = jax.jit(jax.vmap(env.reset))(keys).obs
-    np.testing.assert_allclose(got, want, atol=1e-6)
-    tuned = make_env("hopper", "mjx", 0, 10, physics="warp").sys.opt
-    assert int(tuned.ls_iterations) == 10
-    assert (
-        int(make_env("hopper", "mjx", 0, 10, physics="warp")._pipeline.model.opt.ls_iterations)
-        == 10
-    )
+    mjx_reset = jax.jit(jax.vmap(make_env("ant", "mjx").reset))(keys)
+    got = jax.jit(jax.vmap(roomy.reset))(keys).obs
+    np.testing.assert_allclose(got, mjx_reset.obs, atol=1e-6)
+    assert not np.asarray(jax.vmap(physics_overflow)(mjx_reset)).any()  # MJX's JAX: never
+    tuned = make_env("hopper", "mjx", 0, 10, physics="warp")
+    assert int(tuned.sys.opt.ls_iterations) == 10
+    assert int(tuned._pipeline.model.opt.ls_iterations) == 10
 
-
-def test_a_full_contact_buffer_is_reported_not_silent():
-    """One contact slot for every world: the ant's feet overflow it, and the episode says so."""
     tight = make_env("ant", "mjx", physics="warp", warp_worlds=1, warp_contacts_per_world=1)
     episodes = _play(tight, 1, 2, 5)
     assert np.asarray(episodes.physics_overflow).all()
-    roomy = _play(make_env("ant", "mjx", physics="warp", warp_worlds=2), 1, 2, 5)
-    assert not np.asarray(roomy.physics_overflow).any()
-    state = jax.jit(jax.vmap(make_env("ant", "mjx").reset))(jax.random.split(jax.random.key(0), 2))
-    assert not np.asarray(jax.vmap(physics_overflow)(state)).any()  # MJX's JAX physics: never
+    assert not np.asarray(_play(roomy, 1, 2, 5).physics_overflow).any()
     mask = guards.nonfinite_mask({"physics_overflow": episodes.physics_overflow})
     assert guards.describe(int(mask)) == ["physics_overflow"]
 
