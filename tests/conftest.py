@@ -2,8 +2,9 @@
 
 XLA's CPU backend spends most of a test's time compiling. Unless XLA_FLAGS already chooses an
 optimisation level, the suite compiles with `--xla_backend_optimization_level=1`, about twice as
-fast to compile as the default and still quick to run; every comparison a test makes is between
-computations compiled under the same flags. One persistent compilation cache serves the whole
+fast to compile as the default and still quick to run, and with the options in `_FAST_COMPILE`
+where this jaxlib knows them; every comparison a test makes is between computations compiled
+under the same flags. One persistent compilation cache serves the whole
 session (JAX_COMPILATION_CACHE_DIR, unless it is set already), so that a program that several
 tests build compiles once.
 
@@ -17,12 +18,34 @@ from __future__ import annotations
 import csv
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
 _OPT_FLAG = "--xla_backend_optimization_level"
+# XLA's CPU options that cut its compile time further (a toy training step's by about a third,
+# this 2-core VM): elemental emitters instead of the fusion emitters, and copy insertion without
+# its region analysis. Both change only how XLA builds the program.
+_FAST_COMPILE = (
+    "--xla_cpu_use_fusion_emitters=false",
+    "--xla_cpu_copy_insertion_use_region_analysis=false",
+)
+
+
+def _xla_accepts(flags: str) -> bool:
+    """Whether this jaxlib starts with `flags` (XLA aborts the process on an unknown flag)."""
+    probe = [sys.executable, "-c", "import jax; jax.devices()"]
+    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
+    return subprocess.run(probe, env=env, capture_output=True, timeout=120).returncode == 0
+
+
 if _OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):  # must precede the first JAX computation
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_OPT_FLAG}=1".strip()
+    _flags = f"{os.environ.get('XLA_FLAGS', '')} {_OPT_FLAG}=1".strip()
+    if not any(f.split("=")[0] in _flags for f in _FAST_COMPILE):
+        fast = " ".join((_flags, *_FAST_COMPILE))
+        _flags = fast if _xla_accepts(fast) else _flags
+    os.environ["XLA_FLAGS"] = _flags
 
 # One persistent compilation cache for the whole session: made here in the process that starts
 # the session, before pytest-xdist starts its workers, so they and every process a test starts
