@@ -99,12 +99,16 @@ NEW_1D = {"w": jnp.array([0.5])}, {"w": jnp.array([2.25])}
 
 
 @jax.vmap
-def mix_from_old(key, valid):
-    """Draws an old generation of 4 from OLD_1D (fitness 10 w), then mixes it into NEW_1D."""
-    key_old, key_mix = jax.random.split(key)
-    samples = im.sample(key_old, *OLD_1D, 4)
+def sample_old(key):
+    """An old generation of 4 drawn from OLD_1D."""
+    return im.sample(key, *OLD_1D, 4)
+
+
+@jax.vmap
+def mix_old(key, samples, valid):
+    """`samples` (fitness 10 w) mixed into NEW_1D."""
     state = im.MixingState(samples, 10.0 * samples["w"][:, 0], valid, *OLD_1D)
-    return samples, im.mix(key_mix, state, *NEW_1D)
+    return im.mix(key, state, *NEW_1D)
 
 
 NUM = 20_000  # mixings per test
@@ -112,10 +116,19 @@ NUM = 20_000  # mixings per test
 
 @pytest.fixture(scope="module")
 def mixer():
-    """`mix_from_old`, compiled once for [NUM] keys and [NUM, 4] validity masks."""
-    return compile_fast(
-        mix_from_old, jax.random.split(jax.random.key(0), NUM), jnp.ones((NUM, 4), bool)
-    )
+    """(key [NUM], valid [NUM, 4]) -> (old generation, mixed one): the old generation drawn in
+    a program of its own and mixed in another, as a run keeps it in its state between
+    generations (so a reused individual is the old one's very bits)."""
+    keys, valid = jax.random.split(jax.random.key(0), NUM), jnp.ones((NUM, 4), bool)
+    sample = compile_fast(sample_old, keys)
+    mix = compile_fast(mix_old, keys, sample(keys), valid)
+
+    def run(keys, valid):
+        key_old, key_mix = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
+        old = sample(key_old)
+        return old, mix(key_mix, old, valid)
+
+    return run
 
 
 def test_mixed_generation_is_distributed_as_the_new_one_and_keeps_its_fitness(mixer):
