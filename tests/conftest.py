@@ -26,7 +26,9 @@ from pathlib import Path
 _OPT_FLAG = "--xla_backend_optimization_level"
 # XLA's CPU options that cut its compile time further (a toy training step's by about a third,
 # this 2-core VM): elemental emitters instead of the fusion emitters, and copy insertion without
-# its region analysis. Both change only how XLA builds the program.
+# its region analysis. Both change only how XLA builds the program, but with the elemental
+# emitters an expression XLA copies into two fusions may round differently in each: a test that
+# wants two outputs to hold the same bits takes them from one computed array.
 _FAST_COMPILE = (
     "--xla_cpu_use_fusion_emitters=false",
     "--xla_cpu_copy_insertion_use_region_analysis=false",
