@@ -2,7 +2,7 @@
 
 XLA's CPU backend spends most of a test's time compiling. Unless XLA_FLAGS already chooses an
 optimisation level, the suite compiles with `--xla_backend_optimization_level=1`, about twice as
-fast to compile as the default and still quick to run, and with the options in `_FAST_COMPILE`
+fast to compile as the default and still quick to run, and with the options in `_CPU_COMPILE_FLAGS`
 where this jaxlib knows them; every comparison a test makes is between computations compiled
 under the same flags. One persistent compilation cache serves the whole
 session (JAX_COMPILATION_CACHE_DIR, unless it is set already), so that a program that several
@@ -29,7 +29,7 @@ _OPT_FLAG = "--xla_backend_optimization_level"
 # its region analysis. Both change only how XLA builds the program, but with the elemental
 # emitters an expression XLA copies into two fusions may round differently in each: a test that
 # wants two outputs to hold the same bits takes them from one computed array.
-_FAST_COMPILE = (
+_CPU_COMPILE_FLAGS = (
     "--xla_cpu_use_fusion_emitters=false",
     "--xla_cpu_copy_insertion_use_region_analysis=false",
 )
@@ -44,8 +44,8 @@ def _xla_accepts(flags: str) -> bool:
 
 if _OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):  # must precede the first JAX computation
     _flags = f"{os.environ.get('XLA_FLAGS', '')} {_OPT_FLAG}=1".strip()
-    if not any(f.split("=")[0] in _flags for f in _FAST_COMPILE):
-        fast = " ".join((_flags, *_FAST_COMPILE))
+    if not any(f.split("=")[0] in _flags for f in _CPU_COMPILE_FLAGS):
+        fast = " ".join((_flags, *_CPU_COMPILE_FLAGS))
         _flags = fast if _xla_accepts(fast) else _flags
     os.environ["XLA_FLAGS"] = _flags
 
@@ -115,6 +115,16 @@ CLI_TINY_ARGS = [
     "checkpoint_every=5",
     "loop_unroll=1",
 ]
+
+
+# Per program, for the heavier ones (compiler_options): XLA's cheapest CPU pipeline, about half
+# their compile time.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def compile_fast(fn, *args):
+    """`jax.jit(fn)` compiled for `args` with FAST_COMPILE; call the result with `args`."""
+    return jax.jit(fn).lower(*args).compile(compiler_options=FAST_COMPILE)
 
 
 def tiny_config(**overrides) -> Config:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+from conftest import compile_fast
 
 from cemrl_jax import Config, make_train, make_trainer
 from cemrl_jax.algos.erl import ERLState
@@ -40,13 +41,6 @@ SOLVED = 12.0  # mean final evaluation return over the seeds
 NUM_SEEDS = 2
 REQUIRED = ("generation", "env_steps", "eval_env_steps", "eval_return", "nonfinite")
 
-# Compilation, not running, dominates these tests: XLA's cheapest CPU pipeline halves it.
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-
-
-def compile_fast(fn, *args):
-    """`jax.jit(fn)` compiled for `args` with FAST_COMPILE; call the result with `args`."""
-    return jax.jit(fn).lower(*args).compile(compiler_options=FAST_COMPILE)
 
 
 def config_for(algo: str, **overrides) -> Config:

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import tiny_config
+from conftest import compile_fast, tiny_config
 
 from cemrl_jax.algos import erl, ga
 
@@ -15,13 +15,6 @@ from cemrl_jax.algos import erl, ga
 crossover_leaf = jax.jit(ga.crossover_leaf)
 mutate_leaf = jax.jit(ga.mutate_leaf, static_argnums=(2, 3))
 plan_epoch = jax.jit(ga.plan_epoch, static_argnums=(2,))
-# The heavier programs: XLA's cheapest CPU pipeline halves their compilation.
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-
-
-def compile_fast(fn, *args):
-    """`jax.jit(fn)` compiled for `args` with FAST_COMPILE; call the result with `args`."""
-    return jax.jit(fn).lower(*args).compile(compiler_options=FAST_COMPILE)
 
 
 # --- NumPy replays of the reference loops ---------------------------------------------------------

@@ -6,18 +6,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import tiny_config
+from conftest import compile_fast, tiny_config
 
 from cemrl_jax import importance_mixing as im
 from cemrl_jax import make_train
-
-# Compilation, not running, dominates these tests: XLA's cheapest CPU pipeline halves it.
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-
-
-def compile_fast(fn, *args):
-    """`jax.jit(fn)` compiled for `args` with FAST_COMPILE; call the result with `args`."""
-    return jax.jit(fn).lower(*args).compile(compiler_options=FAST_COMPILE)
 
 
 def gauss2(x, y):
