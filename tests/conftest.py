@@ -70,6 +70,7 @@ from cemrl_jax import Config, make_trainer  # noqa: E402
 from cemrl_jax.checkpoint import Checkpointer  # noqa: E402
 from cemrl_jax.envs import TOY_ENVS, TOY_RADIUS, PointEnv  # noqa: E402
 from cemrl_jax.replay import Transition  # noqa: E402
+from cemrl_jax.rollout import physics_overflow  # noqa: E402
 
 settings.register_profile(
     "cemrl",
@@ -144,6 +145,18 @@ def compose(*overrides: str) -> Config:
     with initialize_config_dir(config_dir=str(cli.CONF_DIR), version_base="1.3"):
         cfg = hydra_compose(config_name="config", overrides=list(overrides))
     return cli.build(OmegaConf.to_container(cfg, resolve=True), list(overrides))[0]
+
+
+def pytest_collection_modifyitems(items):
+    """With -n (`--dist loadgroup`): a module's tests that share a module-scoped fixture run on
+    one worker, which builds the fixture once (else each worker that draws one of them builds it
+    again). xdist hands out the groups first (the most tests first), then the single tests."""
+    for item in items:
+        fixtures = getattr(item, "_fixtureinfo", None)
+        defs = fixtures.name2fixturedefs.values() if fixtures else ()
+        module_scoped = any(d[-1].scope == "module" for d in defs)
+        if module_scoped and item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
 
 
 def pytest_sessionfinish(session):
@@ -277,6 +290,36 @@ def check_generation(config, metrics, rows, done_rule) -> list[slice]:
 
 
 # --- what a run directory holds (tests of the runner) ---------------------------------------------
+
+
+# tests/test_solver_loops.py and tests/test_warp.py step the same hopper of MJX's JAX physics
+# (`step_trajectory(make_env("hopper", "mjx"))`, its XML's solver through the early-exit line
+# search): in one xdist group they run on one worker, one after the other, so the session's
+# compile cache compiles that program once.
+HOPPER_GROUP = pytest.mark.xdist_group("hopper")
+
+
+def step_trajectory(env, steps=30, seeds=2, worlds=3):
+    """`seeds` x `worlds` vmapped as in training, `steps` steps of random actions: every step's
+    observation, reward, done, velocities and physics overflow, each [steps, seeds, worlds, ...]."""
+    keys = jax.random.split(jax.random.key(1), (seeds, worlds))
+    actions = jax.random.uniform(
+        jax.random.key(2), (steps, seeds, worlds, env.action_size), minval=-1
+    )
+    batched = jax.vmap(jax.vmap(env.step))
+
+    def step(states, action):
+        states = batched(states, action)
+        qd = getattr(states.pipeline_state, "qvel", None)
+        if qd is None:  # the generalized backend's name
+            qd = states.pipeline_state.qd
+        overflow = jax.vmap(jax.vmap(physics_overflow))(states)
+        return states, (states.obs, states.reward, states.done, qd, overflow)
+
+    def run(keys):
+        return jax.lax.scan(step, jax.vmap(jax.vmap(env.reset))(keys), actions)[1]
+
+    return jax.jit(run)(keys)
 
 
 def metrics_without_wall_time(run_dir: Path) -> list[list[str]]:

@@ -36,8 +36,9 @@ def differing(a, b) -> list[str]:
     ]
 
 
-def check_sharded_equals_groups(algo: str, num_devices: int, num_seeds: int) -> None:
-    """Sharded over the mesh == one device running each device's share of the seeds."""
+def check_sharded_equals_groups(algo: str, num_devices: int, num_seeds: int) -> list:
+    """Sharded over the mesh == one device running each device's share of the seeds; returns
+    that share-by-share result's leaves."""
     config = tiny_config(algo=algo, **SMALL)
     keys = keys_of(range(num_seeds))
     mesh = distributed.seed_mesh(num_devices)
@@ -51,6 +52,7 @@ def check_sharded_equals_groups(algo: str, num_devices: int, num_seeds: int) -> 
     ref = jax.tree.map(lambda *xs: jnp.concatenate(xs), *groups)
     bad = differing(ref, out)
     assert not bad, f"{len(bad)} leaves differ from one device: {bad[:5]}"
+    return host_leaves(ref)
 
 
 def check_checkpoint_across_device_counts(directory: str) -> None:
@@ -122,13 +124,10 @@ def check_processes(process_id: int, num_processes: int, port: str, out: str) ->
         np.savez(out, *leaves)
 
 
-def check_one_process_matches(out: str, per_device: int, num_seeds: int) -> None:
-    """One process, one device: each device's share of the seeds, bit for bit `out`'s."""
-    config = tiny_config(**SMALL)
-    one = jax.jit(jax.vmap(make_train(config)))
-    keys = keys_of(range(num_seeds))
-    groups = [one(keys[i : i + per_device]) for i in range(0, num_seeds, per_device)]
-    ref = host_leaves(jax.tree.map(lambda *xs: jnp.concatenate(xs), *groups))
+def check_one_process_matches(out: str, num_devices: int) -> None:
+    """One process: CEM-TD3's seeds (one a device) sharded over its `num_devices` devices, and
+    each device's seed run on one device, bit for bit each other and `out`'s."""
+    ref = check_sharded_equals_groups("cem_td3", num_devices, num_devices)
     saved = np.load(out)
     got = [saved[f"arr_{i}"] for i in range(len(saved.files))]
     assert len(got) == len(ref)
@@ -168,12 +167,10 @@ def trainer_obs_size(config) -> int:
 
 if __name__ == "__main__":
     check = sys.argv[1]
-    if check == "seeds":
-        check_sharded_equals_groups("cem_td3", 4, 4)
-    elif check == "process":
+    if check == "process":
         check_processes(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5])
     elif check == "one_process":
-        check_one_process_matches(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
+        check_one_process_matches(sys.argv[2], int(sys.argv[3]))
     elif check == "population":
         check_population_over_devices(4)
     elif check == "refusals":

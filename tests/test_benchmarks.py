@@ -130,16 +130,15 @@ def test_throughput_compares_each_seed_count_with_its_own_floor(monkeypatch, cap
     from benchmarks import throughput
 
     env_batches, learner_seeds = [], []
-    real_env, real_learner = throughput.env_step_seconds, throughput.learner_step_seconds
-    real_end_to_end = throughput.end_to_end
+    real_env, real_end_to_end = throughput.env_step_seconds, throughput.end_to_end
 
     def env_step_seconds(env, batch, steps=200):
         env_batches.append(batch)
         return real_env(env, batch, steps=5)
 
     def learner_step_seconds(config, obs_size, action_size, steps=2000, num_seeds=1):
-        learner_seeds.append(num_seeds)
-        return real_learner(config, obs_size, action_size, steps=20, num_seeds=num_seeds)
+        learner_seeds.append(num_seeds)  # timed for real in test_floor_rows_name_their_seeds...
+        return 1e-4 * num_seeds, 2e-4 * num_seeds, 1e-6  # critic, actor, empty loop: s a step
 
     def end_to_end(config, num_seeds, generations):  # one seed count timed for real
         if num_seeds == 1:
@@ -162,8 +161,12 @@ def test_throughput_compares_each_seed_count_with_its_own_floor(monkeypatch, cap
     for r in e2e.values():
         assert r["x_floor"] == pytest.approx(r["gen_s"] / r["gen_floor_s"])
     assert e2e[1]["gen_floor_s"] != e2e[2]["gen_floor_s"]  # two floors, not one reused
-    for part in ("rollouts", "critic_blocks", "actor_blocks"):
-        assert phase[f"{part}_x_floor"] > 0
+    (floor,) = [r for r in rows if r.get("floor_seeds") == 2]
+    for part in ("rollouts", "critic_blocks", "actor_blocks"):  # each part against its own floor
+        assert phase[f"{part}_x_floor"] == pytest.approx(
+            phase[f"{part}_s"] / floor[f"{part}_floor_s"])
+    assert phase["rollouts_s"] > 0 and phase["critic_blocks_s"] > 0  # timed; actor_blocks is a
+    # difference of two timings, which noise can make negative on a model this small
     assert phase["actor_blocks_s"] == pytest.approx(
         phase["gradient_phase_s"] - phase["critic_blocks_s"])
 

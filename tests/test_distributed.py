@@ -77,12 +77,6 @@ def run_together(commands: list[list[str]], devices: int) -> None:
         assert p.returncode == 0, log[-3000:]
 
 
-def test_sharded_seeds_equal_each_device_s_seeds_on_one_device():
-    """CEM-TD3, 4 seeds over 4 CPU devices: every leaf of the final state and of the metrics, per
-    seed, bit for bit what one device gives each device's seeds."""
-    run_script("seeds")
-
-
 def test_a_population_split_over_4_devices_equals_one_device_to_float_rounding():
     run_script("population")
 
@@ -95,14 +89,15 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def test_two_processes_as_two_hosts_equal_one_process_bit_for_bit(tmp_path):
-    """Two processes with 2 forced CPU devices each join one run (`distributed.initialize`, a
-    local coordinator): 4 seeds over the 4 devices of both, gathered, equal one process running
-    each device's seed, bit for bit."""
+def test_seeds_over_4_devices_of_one_process_or_of_two_equal_each_device_s_seed_alone(tmp_path):
+    """CEM-TD3, 4 seeds, one a device: over the 4 devices of two processes with 2 forced CPU
+    devices each (`distributed.initialize`, a local coordinator; gathered), over the 4 devices
+    of one process, and each device's seed run on one device: every leaf of the final state and
+    of the metrics bit for bit the same."""
     out, port = tmp_path / "two_hosts.npz", str(free_port())
     script = [sys.executable, str(HERE / "distributed_script.py"), "process"]
     run_together([[*script, str(i), "2", port, str(out)] for i in range(2)], devices=2)
-    run_script("one_process", str(out), "1", "4", devices=1)
+    run_script("one_process", str(out), "4", devices=4)
 
 
 def test_a_sharded_checkpoint_restores_onto_2_and_1_devices_bit_for_bit(tmp_path):
@@ -162,42 +157,50 @@ def test_bad_device_counts_are_refused_in_one_line_before_compiling(tmp_path):
         assert "compiling" not in outcome["stdout"] + outcome["stderr"], (args, outcome)
 
 
-def test_the_cli_on_2_devices_equals_1_device_to_float_rounding(tmp_path):
-    """`devices=2 num_seeds=2` (one seed a device; after the first seed retires, `retire_saving=0`,
-    the other runs alone on one device), and `pop_devices=2` (each population split over both),
-    against `devices=1` (both seeds in the batch to the end, `retire_seeds=false`: a compile
-    less; retiring changes only last bits, test_retire.py): the same rows and counters; the
-    floats of the first CLOSE_GENERATIONS generations within 1e-4 (the driver compiled for
-    several devices rounds the gradients' sums differently on CPU, and training then amplifies
-    the difference)."""
+# The command-line runs below: 2 seeds, each on a device of its own (`devices=2`), every seed in
+# the batch to the end; both tests compare against this one run (`straight`, on their worker).
+STRAIGHT = [*CLI_BASE, "tensorboard=false", SESSION_CACHE, "retire_seeds=false"]
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory) -> Path:
+    """The run dir of STRAIGHT, 1500 steps, with `devices=2` of 2 forced devices."""
+    run_dir = tmp_path_factory.mktemp("straight") / "run"
+    result = cli([*STRAIGHT, "total_steps=1500", "devices=2", f"hydra.run.dir={run_dir}"],
+                 devices=2)
+    assert result.returncode == 0, result.stderr
+    return run_dir
+
+
+def test_the_cli_with_a_retirement_and_with_a_split_population_equals_the_straight_run(
+    tmp_path, straight
+):
+    """Against `straight` (seeds over 2 devices, both in the batch to the end): the same run with
+    retirements on (`retire_saving=0`: after the first seed retires the other runs alone, sharded
+    over 1 of the devices), and one device with each population split over both
+    (`pop_devices=2`): the same rows and counters; the floats of the first CLOSE_GENERATIONS
+    generations within 1e-4 (a program compiled for other devices rounds the gradients' sums
+    differently on CPU, and training then amplifies the difference)."""
     from conftest import metrics_without_wall_time
 
     runs = {}
-    for devices in (2, 1, "pop2"):
-        run_dir = tmp_path / f"devices{devices}"
-        placement = ["devices=1", "pop_devices=2"] if devices == "pop2" else [f"devices={devices}"]
-        retire = "retire_saving=0" if devices == 2 else "retire_seeds=false"
-        args = [
-            *CLI_BASE,
-            "total_steps=1500",
-            *placement,
-            "tensorboard=false",
-            retire,
-            SESSION_CACHE,
-            f"hydra.run.dir={run_dir}",
-        ]
+    for name, placement in (("retired", ["devices=2", "retire_saving=0"]),
+                            ("pop2", ["devices=1", "pop_devices=2", "retire_seeds=false"])):
+        run_dir = tmp_path / name
+        args = [*CLI_BASE, "total_steps=1500", *placement, "tensorboard=false", SESSION_CACHE,
+                f"hydra.run.dir={run_dir}"]
         result = cli(args, devices=2)
         assert result.returncode == 0, result.stderr
-        if devices == 2:
+        if name == "retired":
             assert "1 seed left: sharded over 1 of the devices" in result.stdout + result.stderr
-        runs[devices] = metrics_without_wall_time(run_dir)
-    header, *one = runs[1]
+        runs[name] = metrics_without_wall_time(run_dir)
+    header, *one = metrics_without_wall_time(straight)
     exact = [header.index(c) for c in ("seed", "generation", "env_steps", "final_eval")]
     generation = header.index("generation")
-    # Seeds over devices: every row's counters equal. A split population plays each episode in
+    # A retirement: every row's counters equal. A split population plays each episode in
     # another batch shape, so its physics rounds differently too, and on this terminating task
     # the episode lengths part after some tens of generations: only the first rows compare.
-    for sharded, all_rows in ((runs[2], True), (runs["pop2"], False)):
+    for sharded, all_rows in ((runs["retired"], True), (runs["pop2"], False)):
         assert sharded[0] == header
         assert_close_rows(sharded[1:], one, exact, generation, all_rows)
 
@@ -227,22 +230,18 @@ def run_processes(args_of, num_processes: int = 2, devices: int = 1) -> None:
     run_together(commands, devices)
 
 
-def test_the_cli_as_two_processes_resumed_equals_one_process_bit_for_bit(tmp_path):
+def test_the_cli_as_two_processes_resumed_equals_one_process_bit_for_bit(tmp_path, straight):
     """Two processes of one device each (`num_processes=2`), then both resumed with a larger
     budget (process 0's checkpoint, broadcast), against one process with 2 devices run straight
-    through: process 0's metrics.csv equals it, bit for bit; only process 0 writes the run."""
+    through (`straight`): process 0's metrics.csv equals it, bit for bit; only process 0 writes
+    the run."""
     from conftest import metrics_without_wall_time
 
-    cache = SESSION_CACHE  # the resumed processes reuse the programs
-    common = [*CLI_BASE, "tensorboard=false", cache, "retire_seeds=false"]
     dirs = [tmp_path / f"process{i}" for i in range(2)]
-    run_processes(lambda i: [*common, "total_steps=800", f"hydra.run.dir={dirs[i]}"])
+    run_processes(lambda i: [*STRAIGHT, "total_steps=800", f"hydra.run.dir={dirs[i]}"])
     assert (dirs[0] / "checkpoints").is_dir() and (dirs[0] / "policy").is_dir()
     assert not (dirs[1] / "checkpoints").exists() and not (dirs[1] / "metrics.csv").exists()
     run_processes(lambda i: [f"resume={dirs[i]}", "total_steps=1500"])
-    one = tmp_path / "one"
-    result = cli([*common, "total_steps=1500", "devices=2", f"hydra.run.dir={one}"], devices=2)
-    assert result.returncode == 0, result.stderr
     # The first budget's final evaluations are rows of the resumed run alone (the evaluation
     # changes no state), and a seed that waited at the first budget logs its later generations
     # after the other's: per seed, the rest is the uninterrupted run's.
@@ -251,7 +250,7 @@ def test_the_cli_as_two_processes_resumed_equals_one_process_bit_for_bit(tmp_pat
     first = [r for r in rows if r[final] in ("1", "True") and int(r[steps]) < 1500]
     assert len(first) == 2  # one a seed
     kept = [r for r in rows if r not in first]
-    ref_header, *ref = metrics_without_wall_time(one)
+    ref_header, *ref = metrics_without_wall_time(straight)
     assert header == ref_header
     seed, generation = header.index("seed"), header.index("generation")
 

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import jaxopt
 import numpy as np
 import pytest
+from conftest import HOPPER_GROUP, step_trajectory
 from jaxopt._src import loop as jaxopt_loop
 from mujoco.mjx._src import solver
 
@@ -136,41 +137,21 @@ def test_jaxopt_s_projected_gradient_under_vmap_bit_for_bit():
     assert len(set(iterations.tolist())) > 1 and iterations.max() > 1  # they differ
 
 
-def _trajectory(env, steps=30, seeds=2, worlds=3):
-    """`seeds` x `worlds` vmapped as in training, `steps` steps of random actions: every step's
-    observation, reward, done and velocities."""
-    keys = jax.random.split(jax.random.key(1), (seeds, worlds))
-    actions = jax.random.uniform(
-        jax.random.key(2), (steps, seeds, worlds, env.action_size), minval=-1
-    )
-    batched = jax.vmap(jax.vmap(env.step))
-
-    def step(states, action):
-        states = batched(states, action)
-        qd = getattr(states.pipeline_state, "qvel", None)
-        if qd is None:  # the generalized backend's name
-            qd = states.pipeline_state.qd
-        return states, (states.obs, states.reward, states.done, qd)
-
-    def run(keys):
-        return jax.lax.scan(step, jax.vmap(jax.vmap(env.reset))(keys), actions)[1]
-
-    return jax.jit(run)(keys)
-
-
 def _step_jaxpr(env) -> str:
     state = jax.eval_shape(env.reset, jax.random.key(0))
     return str(jax.make_jaxpr(env.step)(state, jnp.zeros(env.action_size)))
 
 
 @pytest.mark.slow
+@HOPPER_GROUP
 def test_hopper_steps_bit_for_bit_with_the_early_exit_line_search():
     """Hopper (50 line-search iterations): every step equal to the last bit, and only the
     early-exit environment's step traces the early-exit loop."""
     own = make_env("hopper", "mjx", linesearch="scan")
-    early = make_env("hopper", "mjx", linesearch="early_exit")
-    want, got = _trajectory(own), _trajectory(early)
-    for name, g, w in zip(("obs", "reward", "done", "qvel"), got, want, strict=True):
+    early = make_env("hopper", "mjx")  # the XML's 50 iterations: `auto` picks the early exit
+    assert early._pipeline.asked == Loops(mjx_linesearch_early_exit=True)
+    want, got = step_trajectory(own), step_trajectory(early)
+    for name, g, w in zip(("obs", "reward", "done", "qvel", "overflow"), got, want, strict=True):
         np.testing.assert_array_equal(g, w, err_msg=name)
     assert np.asarray(want[2]).any() and not np.asarray(want[2]).all()  # some worlds fell
 
@@ -184,8 +165,8 @@ def test_hopper_steps_bit_for_bit_with_the_early_exit_line_search():
 def test_swimmer_steps_bit_for_bit_with_the_early_exit_projected_gradient():
     own = make_env("swimmer", "generalized", pg_loop="scan")
     early = make_env("swimmer", "generalized", pg_loop="early_exit")
-    want, got = (_trajectory(env, steps=10, seeds=1, worlds=4) for env in (own, early))
-    for name, g, w in zip(("obs", "reward", "done", "qd"), got, want, strict=True):
+    want, got = (step_trajectory(env, steps=10, seeds=1, worlds=4) for env in (own, early))
+    for name, g, w in zip(("obs", "reward", "done", "qd", "overflow"), got, want, strict=True):
         np.testing.assert_array_equal(g, w, err_msg=name)
     assert np.abs(np.asarray(want[0][-1] - want[0][0])).max() > 0.1  # it moved
     assert "while[" not in _step_jaxpr(own) and "while[" in _step_jaxpr(early)

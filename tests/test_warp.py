@@ -11,14 +11,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import tiny_config
+from conftest import HOPPER_GROUP, step_trajectory, tiny_config
 
 from cemrl_jax import guards, make_trainer
 from cemrl_jax.config import Config
 from cemrl_jax.envs import make_env, play_worlds, with_warp_worlds
 from cemrl_jax.rollout import physics_overflow, rollout_batch
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, HOPPER_GROUP]  # one worker compiles Warp's kernels once
 
 
 def _linear_policy(params, obs):
@@ -38,24 +38,22 @@ def _play(env, seeds: int, batch: int, steps: int):
 
 
 def test_warp_hopper_equals_mjx_jax_and_fused_frames_the_unfused_bits_under_nested_vmap():
-    """Hopper, 2 seeds x 3 worlds vmapped as training runs them, 20 steps: Warp's transitions
-    equal MJX's JAX physics to float32 rounding. `warp_fuse_frames` (the default) runs an
-    environment step's `n_frames` physics steps (4 on hopper) in one MuJoCo Warp call: on the
-    CPU its episodes are the same bits as with one call a physics step, and its step's program
-    holds one Warp call and no loop, where the plain one loops over the frames."""
-    reference = _play(make_env("hopper", "mjx"), 2, 3, 20)
+    """Hopper, 2 seeds x 3 worlds vmapped as training runs them, 30 steps: Warp's states equal
+    MJX's JAX physics to float32 rounding. `warp_fuse_frames` (the default) runs an environment
+    step's `n_frames` physics steps (4 on hopper) in one MuJoCo Warp call: on the CPU its steps
+    are the same bits as with one call a physics step, and its step's program holds one Warp
+    call and no loop, where the plain one loops over the frames."""
+    reference = step_trajectory(make_env("hopper", "mjx"))  # test_solver_loops.py's program
     fused = make_env("hopper", "mjx", physics="warp", warp_worlds=6)
     plain = make_env("hopper", "mjx", physics="warp", warp_worlds=6, warp_fuse_frames=False)
-    warp = _play(fused, 2, 3, 20)
-    jax.tree.map(np.testing.assert_array_equal, warp, _play(plain, 2, 3, 20))
-    np.testing.assert_array_equal(warp.mask, reference.mask)
-    for field in ("obs", "action", "reward", "next_obs", "done"):
-        got = np.asarray(getattr(warp.transitions, field))
-        want = np.asarray(getattr(reference.transitions, field))
-        np.testing.assert_allclose(got, want, atol=2e-4, rtol=1e-4, err_msg=field)
-    np.testing.assert_allclose(warp.episode_return, reference.episode_return, rtol=1e-4)
-    assert not np.asarray(warp.physics_overflow).any()
-    assert not np.asarray(reference.physics_overflow).any()
+    warp = step_trajectory(fused)
+    jax.tree.map(np.testing.assert_array_equal, warp, step_trajectory(plain))
+    names = ("obs", "reward", "done", "qvel", "overflow")
+    for name, got, want in zip(names, warp, reference, strict=True):
+        np.testing.assert_allclose(got, want, atol=2e-4, rtol=1e-4, err_msg=name)
+    done, overflow = np.asarray(reference[2]), np.asarray(warp[4])
+    assert done.any() and not done.all()  # some worlds fell: their terminations agree too
+    assert not overflow.any()
 
     state, action = plain.reset(jax.random.key(0)), jnp.zeros(plain.action_size)
     programs = [jax.jit(env.step).lower(state, action).as_text() for env in (plain, fused)]
