@@ -147,16 +147,8 @@ def compose(*overrides: str) -> Config:
     return cli.build(OmegaConf.to_container(cfg, resolve=True), list(overrides))[0]
 
 
-def pytest_configure(config):
-    """With -n, xdist's default distribution (`load`) becomes `loadgroup`, unless `--dist` was
-    given: the tests of one `xdist_group` run on one worker, which builds their programs once."""
-    explicit = any(a.startswith("--dist") for a in config.invocation_params.args)
-    if getattr(config.option, "dist", "no") == "load" and not explicit:
-        config.option.dist = "loadgroup"
-
-
 def pytest_collection_modifyitems(items):
-    """With -n (`loadgroup`, above): a module's tests that share a module-scoped fixture run on
+    """With -n (`--dist loadgroup`): a module's tests that share a module-scoped fixture run on
     one worker, which builds the fixture once (else each worker that draws one of them builds it
     again). xdist hands out the groups first (the most tests first), then the single tests."""
     for item in items:
