@@ -289,9 +289,6 @@ def check_generation(config, metrics, rows, done_rule) -> list[slice]:
     return episodes
 
 
-# --- what a run directory holds (tests of the runner) ---------------------------------------------
-
-
 # tests/test_solver_loops.py and tests/test_warp.py step the same hopper of MJX's JAX physics
 # (`step_trajectory(make_env("hopper", "mjx"))`, its XML's solver through the early-exit line
 # search): in one xdist group they run on one worker, one after the other, so the session's
@@ -320,6 +317,9 @@ def step_trajectory(env, steps=30, seeds=2, worlds=3):
         return jax.lax.scan(step, jax.vmap(jax.vmap(env.reset))(keys), actions)[1]
 
     return jax.jit(run)(keys)
+
+
+# --- what a run directory holds (tests of the runner) ---------------------------------------------
 
 
 def metrics_without_wall_time(run_dir: Path) -> list[list[str]]:

@@ -36,10 +36,10 @@ def differing(a, b) -> list[str]:
     ]
 
 
-def check_sharded_equals_groups(algo: str, num_devices: int, num_seeds: int) -> list:
-    """Sharded over the mesh == one device running each device's share of the seeds; returns
-    that share-by-share result's leaves."""
-    config = tiny_config(algo=algo, **SMALL)
+def check_sharded_equals_groups(num_devices: int, num_seeds: int) -> list:
+    """CEM-TD3 sharded over the mesh == one device running each device's share of the seeds;
+    returns that share-by-share result's leaves."""
+    config = tiny_config(**SMALL)
     keys = keys_of(range(num_seeds))
     mesh = distributed.seed_mesh(num_devices)
     out = distributed.make_train_sharded(config, mesh)(distributed.shard_seeds(keys, mesh))
@@ -127,7 +127,7 @@ def check_processes(process_id: int, num_processes: int, port: str, out: str) ->
 def check_one_process_matches(out: str, num_devices: int) -> None:
     """One process: CEM-TD3's seeds (one a device) sharded over its `num_devices` devices, and
     each device's seed run on one device, bit for bit each other and `out`'s."""
-    ref = check_sharded_equals_groups("cem_td3", num_devices, num_devices)
+    ref = check_sharded_equals_groups(num_devices, num_devices)
     saved = np.load(out)
     got = [saved[f"arr_{i}"] for i in range(len(saved.files))]
     assert len(got) == len(ref)
