@@ -7,7 +7,7 @@
 Each curve is the return of the mean actor against counted environment steps (`eval_env_steps`:
 the steps at which that actor was formed) over the seeds of comparable runs: runs are grouped by
 their whole config apart from the seed (algorithm, environment, budget, every hyper-parameter;
-the options that never change results, `loop_unroll`, `flat_optimizer` and `presample_draws`,
+the options that never change results, such as `loop_unroll`, `linesearch` or `warp_graph_mode`,
 aside), so runs of another budget or setting become curves of their own instead of extra seeds.
 A curve shows the mean over seeds with a 68% confidence band (mean ± one standard error) and the
 median dotted. An evaluation column (`eval_*`) is drawn from the rows that evaluated (the others
@@ -38,8 +38,10 @@ import yaml
 RUN_FILES = ("config.yaml", "metrics.csv")
 EXIT_USAGE, EXIT_IO = 2, 4
 # Config keys that never change what is computed (beyond float rounding): not a reason to split.
+# The solver-loop and CUDA-graph choices are how a result is computed, not which one (config.py).
 SAME_RESULTS = (
     "loop_unroll", "flat_optimizer", "presample_draws", "max_generations", "warp_fuse_frames",
+    "linesearch", "pg_loop", "warp_graph_mode",
 )
 
 

@@ -233,14 +233,19 @@ def test_plots_are_git_ignored():
 # --- plot: comparable runs only -------------------------------------------------------------------
 
 
-def _fake_run(path: Path, total_steps: int, seed: int, ends_at: int) -> Path:
-    config = tiny_config(total_steps=total_steps)
+def _fake_run(
+    path: Path, total_steps: int, seed: int, ends_at: int, drop: tuple = (), **overrides
+) -> Path:
+    """A run directory's config.yaml and metrics.csv; `drop`: keys its (older) config lacks."""
+    config = tiny_config(total_steps=total_steps, **overrides)
     path.mkdir(parents=True)
     (path / "config.yaml").write_text(
         yaml.safe_dump(
             {
                 "config": {
-                    k: list(v) if isinstance(v, tuple) else v for k, v in config.to_dict().items()
+                    k: list(v) if isinstance(v, tuple) else v
+                    for k, v in config.to_dict().items()
+                    if k not in drop
                 },
                 "runner": {"seed": seed, "num_seeds": 1},
             }
@@ -270,6 +275,21 @@ def test_plot_groups_runs_by_their_config_and_says_where_it_cuts(tmp_path, capsy
         r"reach up to 19,900 steps",
         out,
     ), out
+
+
+def test_plot_labels_name_what_changes_results_not_how_it_was_computed(tmp_path, capsys):
+    """A run from before `linesearch` existed and one with another solver loop are one curve
+    (the same numbers); the curve with importance mixing is labelled by that alone."""
+    from experiments import plot
+
+    _fake_run(tmp_path / "old", 2000, 0, 2000, drop=("linesearch", "warp_graph_mode"))
+    _fake_run(tmp_path / "new", 2000, 1, 2000, linesearch="early_exit", pg_loop="scan")
+    _fake_run(tmp_path / "im", 2000, 0, 2000, importance_mixing=True, linesearch="scan")
+    plot.main([str(tmp_path), "--out", str(tmp_path / "plots")])
+    out = capsys.readouterr().out
+    assert "toy.png: 2 curve(s), 3 seed(s)" in out, out
+    assert "cem_td3, importance_mixing=False: 2 seeds from 2 runs" in out, out
+    assert "cem_td3, importance_mixing=True: 1 seed from 1 run" in out, out
 
 
 def test_plot_refuses_an_unknown_by_key_and_an_out_that_is_a_file(tmp_path, capsys):
