@@ -20,6 +20,16 @@ from cemrl_jax.td3 import TD3, ActorState, CriticState
 Params = Any
 
 
+def check_actor_step_impl(config: Config) -> None:
+    """These baselines step their actors inside TD3's iterations (a persistent Adam interleaved
+    with critic steps), which `actor_step_impl=pallas` (CEM-RL's actor blocks) does not cover."""
+    if config.actor_step_impl != "xla":
+        raise ValueError(
+            f"actor_step_impl={config.actor_step_impl!r} covers CEM-RL's actor blocks "
+            f"(cem_td3, cem_ddpg); algo={config.algo} needs actor_step_impl=xla"
+        )
+
+
 def td3_iterations(
     td3: TD3,
     config: Config,

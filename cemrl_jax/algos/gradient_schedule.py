@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from cemrl_jax import replay
+from cemrl_jax import pallas_actor, replay
 from cemrl_jax.config import Config
 from cemrl_jax.core import Metrics, Params, fori_loop
 from cemrl_jax.distributed import constrain_population
@@ -72,6 +72,8 @@ def actor_block(
 ) -> tuple[Params, jax.Array]:
     """`num_steps` (<= max_steps) actor updates from a fresh Adam against a fixed critic."""
     draw = block_draws(config, key, buffer, max_steps)
+    if config.actor_step_impl == "pallas":
+        return pallas_actor.actor_block(config, draw, actor_params, critic_params, num_steps)
 
     def body(i, carry):
         actor, loss_sum = carry
