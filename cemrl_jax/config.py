@@ -34,7 +34,7 @@ WEIGHTS = ("log", "uniform")
 VAR_SCALES = ("reference", "paper")
 ACTIVATIONS = ("tanh", "relu")
 MATMUL_PRECISIONS = ("default", "float32")  # see Config.matmul_precision
-ACTOR_STEP_IMPLS = ("xla", "pallas")  # see Config.actor_step_impl
+STEP_IMPLS = ("xla", "pallas")  # see Config.actor_step_impl, Config.critic_step_impl
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -100,11 +100,12 @@ class Config:
     # newer, H100/H200 included; exact float32 on CPU) | float32 = exact float32 everywhere, as
     # the reference's PyTorch (TF32 matmuls off by default since PyTorch 1.12).
     matmul_precision: str = "default"
-    # The actor step of CEM-RL's actor blocks: xla (JAX's autodiff and optax's Adam, ~40 kernels
-    # a step) | pallas (the same maths as 4 hand-written kernels, cemrl_jax/pallas_actor.py:
-    # float32 rounding apart; the paper's networks only: 2 hidden layers each, a tanh actor, no
-    # layer norm; on a CPU it runs in Pallas' interpreter)
+    # The steps of CEM-RL's actor and critic blocks: xla (JAX's autodiff and optax's Adam) |
+    # pallas (the same maths as a few hand-written kernels, cemrl_jax/kernels/: float32 rounding
+    # apart; the paper's networks only: 2 hidden layers each, a tanh actor, no layer norm; the
+    # critic's with flat_optimizer=false; on a CPU they run in Pallas' interpreter)
     actor_step_impl: str = "xla"
+    critic_step_impl: str = "xla"  # the same choice for the critic blocks' steps
     # --- TD3 ----------------------------------------------------------------------------------
     actor_lr: float = 1e-3  # Adam learning rate of the learners (a fresh Adam each generation)
     critic_lr: float = 1e-3  # Adam learning rate of the shared critic
@@ -357,19 +358,22 @@ def _check_values(c: Config) -> None:
         c.matmul_precision in MATMUL_PRECISIONS,
         f"matmul_precision={c.matmul_precision!r} must be one of {MATMUL_PRECISIONS}",
     )
+    for name in ("actor_step_impl", "critic_step_impl"):
+        impl = getattr(c, name)
+        _require(impl in STEP_IMPLS, f"{name}={impl!r} must be one of {STEP_IMPLS}")
+        if impl == "pallas":
+            _require(
+                len(c.actor_hidden) == 2 and len(c.critic_hidden) == 2,
+                f"{name}=pallas needs two hidden layers in actor_hidden and critic_hidden",
+            )
+            _require(
+                c.actor_activation == "tanh" and not c.layer_norm,
+                f"{name}=pallas needs actor_activation=tanh and layer_norm=false",
+            )
     _require(
-        c.actor_step_impl in ACTOR_STEP_IMPLS,
-        f"actor_step_impl={c.actor_step_impl!r} must be one of {ACTOR_STEP_IMPLS}",
+        c.critic_step_impl == "xla" or not c.flat_optimizer,
+        "critic_step_impl=pallas keeps the critic's Adam state per layer: flat_optimizer=false",
     )
-    if c.actor_step_impl == "pallas":
-        _require(
-            len(c.actor_hidden) == 2 and len(c.critic_hidden) == 2,
-            "actor_step_impl=pallas needs two hidden layers in actor_hidden and critic_hidden",
-        )
-        _require(
-            c.actor_activation == "tanh" and not c.layer_norm,
-            "actor_step_impl=pallas needs actor_activation=tanh and layer_norm=false",
-        )
     _require(len(c.actor_hidden) >= 1, "actor_hidden must have at least one layer")
     _require(len(c.critic_hidden) >= 1, "critic_hidden must have at least one layer")
     _require(c.batch_size >= 1, f"batch_size={c.batch_size} must be >= 1")

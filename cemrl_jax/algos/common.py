@@ -20,14 +20,15 @@ from cemrl_jax.td3 import TD3, ActorState, CriticState
 Params = Any
 
 
-def check_actor_step_impl(config: Config) -> None:
-    """These baselines step their actors inside TD3's iterations (a persistent Adam interleaved
-    with critic steps), which `actor_step_impl=pallas` (CEM-RL's actor blocks) does not cover."""
-    if config.actor_step_impl != "xla":
-        raise ValueError(
-            f"actor_step_impl={config.actor_step_impl!r} covers CEM-RL's actor blocks "
-            f"(cem_td3, cem_ddpg); algo={config.algo} needs actor_step_impl=xla"
-        )
+def check_step_impls(config: Config) -> None:
+    """These baselines step their learners inside TD3's iterations (a persistent actor Adam
+    interleaved with critic steps), which the `pallas` steps (CEM-RL's blocks) do not cover."""
+    for name in ("actor_step_impl", "critic_step_impl"):
+        if getattr(config, name) != "xla":
+            raise ValueError(
+                f"{name}={getattr(config, name)!r} covers CEM-RL's gradient blocks (cem_td3, "
+                f"cem_ddpg); algo={config.algo} needs {name}=xla"
+            )
 
 
 def td3_iterations(

@@ -291,7 +291,7 @@ def make_trainer(config: Config) -> Trainer:
 
 
 def _check(config: Config) -> None:
-    common.check_actor_step_impl(config)
+    common.check_step_impls(config)
     if max(1, int(config.erl_elite_fraction * config.pop_size)) >= config.pop_size:
         raise ValueError(
             f"erl_elite_fraction={config.erl_elite_fraction} leaves no offspring in "

@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from cemrl_jax import pallas_actor, replay
+from cemrl_jax import replay
 from cemrl_jax.config import Config
 from cemrl_jax.core import Metrics, Params, fori_loop
 from cemrl_jax.distributed import constrain_population
@@ -56,6 +56,10 @@ def critic_block(
     if config.twin_critic:
         noise_fn = lambda k: td3.target_noise(k, config.batch_size)
     draw = block_draws(config, key, buffer, max_steps, noise_fn)
+    if config.critic_step_impl == "pallas":
+        from cemrl_jax.kernels import critic_step
+
+        return critic_step.critic_block(config, draw, critic, actor_params, num_steps)
 
     def body(i, carry):
         critic, loss_sum = carry
@@ -73,7 +77,9 @@ def actor_block(
     """`num_steps` (<= max_steps) actor updates from a fresh Adam against a fixed critic."""
     draw = block_draws(config, key, buffer, max_steps)
     if config.actor_step_impl == "pallas":
-        return pallas_actor.actor_block(config, draw, actor_params, critic_params, num_steps)
+        from cemrl_jax.kernels import actor_step
+
+        return actor_step.actor_block(config, draw, actor_params, critic_params, num_steps)
 
     def body(i, carry):
         actor, loss_sum = carry

@@ -215,7 +215,7 @@ def make_trainer(config: Config) -> Trainer:
 
 
 def _check(config: Config) -> None:
-    common.check_actor_step_impl(config)
+    common.check_step_impls(config)
     if config.algo == "multi_td3" and config.num_learners < 1:
         raise ValueError(
             f"num_learners={config.num_learners} (the number of actors) must be >= 1 for "

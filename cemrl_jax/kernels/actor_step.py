@@ -1,0 +1,213 @@
+"""CEM-RL's actor step as four kernels: `Config.actor_step_impl="pallas"`.
+
+The maths of `td3.update_actor` for the paper's networks (a 2-hidden-layer tanh actor; critic
+head 1, 2 hidden leaky-ReLU layers): L_pi = -mean Q_1(s, pi(s)), then Adam.
+
+  rows kernel    grid: blocks of ROWS batch rows. The forward pass through the actor and critic
+                 head 1 and the backward pass to the actor's pre-activation gradients (da1, da2,
+                 da3), in one launch: dL/dq = -1/B does not depend on q, so the critic's
+                 backward runs in the same pass over its second layer as its forward, a COLS-wide
+                 chunk of the layer at a time.
+  layer kernels  one per actor layer (`common.make_layer_update`): dW = X^T dY and Adam.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.experimental import pallas as pl
+
+from cemrl_jax.kernels import common
+from cemrl_jax.kernels.common import ROWS, Dims, chunk, leaky, leaky_slope, pad_to
+
+
+class PaddedActor(NamedTuple):
+    """An actor block's state in the padded layout: params, Adam's moments, its step count."""
+
+    params: dict  # {w1, b1, w2, b2, w3, b3}: w [n_in, n_out], b [1, n_out], padded
+    mu: dict  # Adam's first moments, the same tree
+    nu: dict  # Adam's second moments
+    count: jax.Array  # [] int32 steps taken
+
+
+def pad_actor(dims: Dims, actor_params) -> dict:
+    p = dims.padded
+    shapes = [(p["O"], p["H1"]), (p["H1"], p["H2"]), (p["H2"], p["A"])]
+    out = {}
+    for i, shape in enumerate(shapes):
+        layer = common.dense(actor_params, "MLP_0", i)
+        out[f"w{i + 1}"] = pad_to(layer["kernel"], shape)
+        out[f"b{i + 1}"] = pad_to(layer["bias"][None], (1, shape[1]))
+    return out
+
+
+def unpad_actor(dims: Dims, padded: dict) -> dict:
+    """The inverse of `pad_actor`: Flax actor params."""
+    sizes = [dims.obs, *dims.actor_hidden, dims.action]
+    layers = {
+        f"TorchDense_{i}": {
+            "kernel": padded[f"w{i + 1}"][: sizes[i], : sizes[i + 1]],
+            "bias": padded[f"b{i + 1}"][0, : sizes[i + 1]],
+        }
+        for i in range(3)
+    }
+    return {"params": {"MLP_0": layers}}
+
+
+def init_padded(dims: Dims, actor_params) -> PaddedActor:
+    params = pad_actor(dims, actor_params)
+    zeros = jax.tree.map(jnp.zeros_like, params)
+    return PaddedActor(params, zeros, zeros, jnp.zeros((), jnp.int32))
+
+
+def actor_forward(dot, s, w1, b1, w2, b2, w3, b3, h2_out=None):
+    """pi(s) / max_action for ROWS rows: (h1 [ROWS, H1], u = tanh(a3) [ROWS, A]); h2 is stored
+    in `h2_out` if given."""
+    h1 = jnp.tanh(dot(s, w1[...]) + b1[...])
+
+    def h2_chunk(j, a3):
+        cols = chunk(j)
+        h2_j = jnp.tanh(dot(h1, w2[:, cols]) + b2[:, cols])  # [ROWS, COLS]
+        if h2_out is not None:
+            h2_out[:, cols] = h2_j
+        return a3 + dot(h2_j, w3[cols, :])
+
+    n_chunks = w2.shape[1] // common.COLS
+    a3 = lax.fori_loop(0, n_chunks, h2_chunk, jnp.zeros((ROWS, w3.shape[1]), jnp.float32))
+    return h1, jnp.tanh(a3 + b3[...])
+
+
+def _rows_kernel(
+    obs, w1, b1, w2, b2, w3, b3, v1, c1, v2, c2, v3, c3,  # inputs
+    q_out, h1_out, h2_out, da1_out, da2_out, da3_out,  # outputs, blocks of ROWS rows
+    *, batch: int, max_action: float, precision, barrier,
+):  # fmt: skip
+    dot, dot_t = common.dots(precision)
+    n_obs, n_act = obs.shape[1], w3.shape[1]
+    s = obs[...]  # [ROWS, O]
+    h1, u = actor_forward(dot, s, w1, b1, w2, b2, w3, b3, h2_out)
+    h1_out[...] = h1
+    action = max_action * u  # [ROWS, A]; 0 in padded action columns
+
+    # Critic head 1: z1 from the obs rows and the action rows of its first layer.
+    v1a = v1[pl.ds(n_obs, n_act), :]  # [A, C1]
+    g1 = leaky(dot(s, v1[pl.ds(0, n_obs), :]) + dot(action, v1a) + c1[...])  # [ROWS, C1]
+    # dL/dq = -1/B on real rows, in column 0 of the [ROWS, 16] layout of v3 ([C2, 16]).
+    col0 = lax.broadcasted_iota(jnp.int32, (ROWS, v3.shape[1]), 1) == 0
+    dq = jnp.where(common.batch_mask(batch) & col0, -1.0 / batch, 0.0)
+
+    def critic_chunk(j, carry):
+        q, dg1 = carry
+        cols = chunk(j)
+        z2_j = dot(g1, v2[:, cols]) + c2[:, cols]  # [ROWS, COLS]
+        q = q + dot(leaky(z2_j), v3[cols, :])  # [ROWS, 16], column 0
+        dz2_j = dot_t(dq, v3[cols, :]) * leaky_slope(z2_j)
+        return q, dg1 + dot_t(dz2_j, v2[:, cols])
+
+    n_c2 = v2.shape[1] // common.COLS
+    q, dg1 = lax.fori_loop(0, n_c2, critic_chunk, (jnp.zeros(dq.shape), jnp.zeros(g1.shape)))
+    q_out[...] = jnp.sum(jnp.where(col0, q + c3[...], 0.0), axis=1)
+    dz1 = dg1 * leaky_slope(g1)
+    da3 = dot_t(dz1, v1a) * (max_action * (1.0 - u * u))  # [ROWS, A]
+    da3_out[...] = da3
+    barrier()  # h1 and h2 were stored by other threads of this program
+
+    def actor_back(j, dh1):
+        cols = chunk(j)
+        h2_j = h2_out[:, cols]
+        da2_j = dot_t(da3, w3[cols, :]) * (1.0 - h2_j * h2_j)  # [ROWS, COLS]
+        da2_out[:, cols] = da2_j
+        return dh1 + dot_t(da2_j, w2[:, cols])
+
+    dh1 = lax.fori_loop(0, w2.shape[1] // common.COLS, actor_back, jnp.zeros(h1.shape))
+    h1 = h1_out[...]  # read back rather than kept in registers through both passes
+    da1_out[...] = dh1 * (1.0 - h1 * h1)
+
+
+ACTOR_KEYS = ("w1", "b1", "w2", "b2", "w3", "b3")
+HEAD_KEYS = ("v1", "c1", "v2", "c2", "v3", "c3")
+
+
+def make_actor_step(dims: Dims, *, lr: float, max_action: float, precision, interpret: bool):
+    """`step(PaddedActor, critic head [critic_step.pad_critic's, one head], obs [B, obs])
+    -> (PaddedActor, loss)`."""
+    p = dims.padded
+    adam = common.AdamConst(lr)
+    layer_update = common.make_layer_update(adam, precision, interpret)
+    kernel = functools.partial(_rows_kernel, batch=dims.batch, max_action=max_action,
+                               precision=precision, barrier=common.barrier(interpret))
+    widths = [p["H1"], p["H2"], p["H1"], p["H2"], p["A"]]  # h1, h2, da1, da2, da3
+
+    def rows_call(obs, actor, head):
+        def row_block(width):
+            return pl.BlockSpec((ROWS, width), lambda i: (i, 0))
+
+        def whole(x):
+            return pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)
+
+        inputs = [obs, *(actor[k] for k in ACTOR_KEYS), *(head[k] for k in HEAD_KEYS)]
+        return pl.pallas_call(
+            kernel,
+            grid=(p["B"] // ROWS,),
+            in_specs=[row_block(p["O"]), *(whole(x) for x in inputs[1:])],
+            out_specs=[pl.BlockSpec((ROWS,), lambda i: (i,)), *(row_block(w) for w in widths)],
+            out_shape=[jax.ShapeDtypeStruct((p["B"],), jnp.float32),
+                       *(jax.ShapeDtypeStruct((p["B"], w), jnp.float32) for w in widths)],
+            **common.backend_params(interpret),
+        )(*inputs)
+
+    def step(state: PaddedActor, head: dict, obs):
+        obs = pad_to(obs, (p["B"], p["O"]))
+        q, h1, h2, da1, da2, da3 = rows_call(obs, state.params, head)
+        count = state.count + 1
+        bc = common.bias_correction(adam, count)
+        new, mu, nu = dict(state.params), dict(state.mu), dict(state.nu)
+        for i, (x, dy) in enumerate([(obs, da1), (h1, da2), (h2, da3)], start=1):
+            w, b = f"w{i}", f"b{i}"
+            (new[w], mu[w], nu[w]), (new[b], mu[b], nu[b]) = layer_update(
+                x, dy, bc, (new[w], mu[w], nu[w]), (new[b], mu[b], nu[b])
+            )
+        loss = -jnp.sum(q[: dims.batch]) / dims.batch
+        return PaddedActor(new, mu, nu, count), loss
+
+    return step
+
+
+def actor_block(config, draw, actor_params, critic_params, num_steps):
+    """`gradient_schedule.actor_block` through the kernels: `num_steps` actor steps from a fresh
+    Adam against the fixed `critic_params`; `draw(i) -> (batch, _)` gives step i's minibatch."""
+    from cemrl_jax.core import fori_loop
+    from cemrl_jax.kernels.critic_step import pad_critic
+    from cemrl_jax.networks import make_actor, matmul_precision
+
+    obs_size, action_size = param_sizes(actor_params)
+    dims = Dims.of(config, obs_size, action_size)
+    step = make_actor_step(
+        dims,
+        lr=config.actor_lr,
+        max_action=make_actor(config, action_size).max_action,
+        precision=matmul_precision(config.matmul_precision),
+        interpret=jax.default_backend() != "gpu",
+    )
+    head = jax.tree.map(lambda x: x[0], pad_critic(dims, critic_params))  # fixed for the block
+
+    def body(i, carry):
+        state, loss_sum = carry
+        batch, _ = draw(i)
+        state, loss = step(state, head, batch.obs)
+        return state, loss_sum + loss
+
+    init = (init_padded(dims, actor_params), jnp.zeros(()))
+    state, loss_sum = fori_loop(num_steps, body, init, config.loop_unroll)
+    return unpad_actor(dims, state.params), loss_sum / jnp.maximum(num_steps, 1)
+
+
+def param_sizes(actor_params) -> tuple[int, int]:
+    """(obs size, action size) of Flax actor params."""
+    obs_size = common.dense(actor_params, "MLP_0", 0)["kernel"].shape[-2]
+    action_size = common.dense(actor_params, "MLP_0", 2)["kernel"].shape[-1]
+    return obs_size, action_size

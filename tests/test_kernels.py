@@ -1,0 +1,278 @@
+"""`actor_step_impl` / `critic_step_impl = pallas`: the hand-written steps against `td3`'s.
+
+On a CPU the kernels run in Pallas' interpreter, the same program the GPU compiles apart from
+the tiles' arithmetic, so these tests hold the maths: the padded layouts, the fused forward and
+backward passes, the bias and weight gradients, Adam, the Polyak update. The lowering tests
+lower the paper-sized steps for a CUDA card (no GPU needed), which catches what Triton cannot
+express.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import tiny_config
+
+from cemrl_jax.config import Config
+from cemrl_jax.kernels import actor_step, critic_step
+from cemrl_jax.kernels.common import Dims
+from cemrl_jax.networks import make_actor, make_critic
+from cemrl_jax.replay import Transition
+from cemrl_jax.td3 import make_td3
+
+# Odd sizes on purpose: every axis is padded (obs 5 -> 16, hidden 24 -> 64, batch 20 -> 32).
+OBS, ACTION = 5, 3
+CONFIG = Config(env="toy", actor_hidden=(24, 20), critic_hidden=(20, 12), batch_size=20)
+
+
+def _setup(config: Config, seed: int = 0):
+    actor, critic = make_actor(config, ACTION), make_critic(config)
+    k_actor, k_critic, k_obs = jax.random.split(jax.random.key(seed), 3)
+    actor_params = actor.init(k_actor, jnp.zeros((1, OBS)))
+    critic_params = critic.init(k_critic, jnp.zeros((1, OBS)), jnp.zeros((1, ACTION)))
+    obs = jax.random.normal(k_obs, (4, config.batch_size, OBS))  # 4 steps' minibatches
+    return actor, critic, actor_params, critic_params, obs
+
+
+def _batch(obs):  # the actor loss reads obs only
+    n = obs.shape[0]
+    return Transition(obs, jnp.zeros((n, ACTION)), jnp.zeros(n), obs, jnp.zeros(n))
+
+
+def _xla_steps(config, actor, critic, actor_params, critic_params, obs):
+    td3 = make_td3(config, actor, critic)
+    state, losses = td3.init_actor(actor_params), []
+    for batch_obs in obs:
+        state, loss = td3.update_actor(state, critic_params, _batch(batch_obs))
+        losses.append(loss)
+    return state.params, jnp.stack(losses)
+
+
+def _head(dims, critic_params):
+    return jax.tree.map(lambda x: x[0], critic_step.pad_critic(dims, critic_params))
+
+
+def _pallas_steps(config, actor_params, critic_params, obs):
+    dims = Dims.of(config, OBS, ACTION)
+    step = actor_step.make_actor_step(
+        dims, lr=config.actor_lr, max_action=1.0, precision=None, interpret=True
+    )
+    head = _head(dims, critic_params)
+    state, losses = actor_step.init_padded(dims, actor_params), []
+    for batch_obs in obs:
+        state, loss = step(state, head, batch_obs)
+        losses.append(loss)
+    return state, actor_step.unpad_actor(dims, state.params), jnp.stack(losses)
+
+
+def test_the_pallas_step_is_td3_update_actor():
+    """Four steps from a fresh Adam: every parameter and loss within float32 rounding of XLA's,
+    against steps that move the parameters by ~lr each."""
+    actor, critic, actor_params, critic_params, obs = _setup(CONFIG)
+    want, want_losses = jax.jit(_xla_steps, static_argnums=(0, 1, 2))(
+        CONFIG, actor, critic, actor_params, critic_params, obs
+    )
+    _, got, got_losses = jax.jit(_pallas_steps, static_argnums=0)(
+        CONFIG, actor_params, critic_params, obs
+    )
+    np.testing.assert_allclose(got_losses, want_losses, rtol=1e-5, atol=1e-6)
+    for path, w in jax.tree_util.tree_leaves_with_path(want):
+        g = got
+        for key in path:
+            g = g[key.key]
+        moved = np.abs(np.asarray(w) - np.asarray(_leaf(actor_params, path))).max()
+        assert moved > 0.5 * 4 * CONFIG.actor_lr, jax.tree_util.keystr(path)  # Adam moved it
+        np.testing.assert_allclose(g, w, atol=1e-3 * moved, err_msg=jax.tree_util.keystr(path))
+
+
+def _leaf(tree, path):
+    for key in path:
+        tree = tree[key.key]
+    return tree
+
+
+def test_padding_stays_zero_and_adam_counts_the_steps():
+    actor, critic, actor_params, critic_params, obs = _setup(CONFIG, seed=1)
+    state, _, _ = _pallas_steps(CONFIG, actor_params, critic_params, obs)
+    dims = Dims.of(CONFIG, OBS, ACTION)
+    real = [OBS, *CONFIG.actor_hidden, ACTION]
+    assert int(state.count) == len(obs)
+    for tree in (state.params, state.mu, state.nu):
+        for i in range(3):
+            w, b = np.asarray(tree[f"w{i + 1}"]), np.asarray(tree[f"b{i + 1}"])
+            assert w.shape == (_pow2_of(dims, i), _pow2_of(dims, i + 1))
+            outside = np.ones(w.shape, bool)
+            outside[: real[i], : real[i + 1]] = False
+            assert not w[outside].any() and not b[0, real[i + 1] :].any()
+            assert np.abs(w[: real[i], : real[i + 1]]).min() >= 0  # and the rest is there
+    assert np.abs(state.nu["w2"][: real[1], : real[2]]).max() > 0
+
+
+def _pow2_of(dims, i):
+    p = dims.padded
+    return [p["O"], p["H1"], p["H2"], p["A"]][i]
+
+
+def test_vmapped_over_learners_each_is_its_own_step():
+    """Under `jax.vmap` (learners, seeds) the grid grows an axis; each learner's result is the
+    one it gets alone (to the last bits: XLA's CPU dots round batched and single alike only
+    mostly)."""
+    _, _, _, critic_params, obs = _setup(CONFIG)
+    actor = make_actor(CONFIG, ACTION)
+    learners = jax.vmap(lambda k: actor.init(k, jnp.zeros((1, OBS))))(
+        jax.random.split(jax.random.key(3), 3)
+    )
+    run = jax.jit(lambda a, o: _pallas_steps(CONFIG, a, critic_params, o)[1:])
+    together = jax.vmap(run)(learners, jnp.stack([obs, obs[::-1], obs * 2]))
+    for i, o in enumerate([obs, obs[::-1], obs * 2]):
+        alone = run(jax.tree.map(lambda x, i=i: x[i], learners), o)
+        for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(together), strict=True):
+            np.testing.assert_allclose(a, b[i], rtol=1e-6, atol=1e-7)
+
+
+def _ant_sized():
+    dims = Dims(100, 27, 8, (400, 300), (400, 300))
+    config = Config(env="toy")
+    actor, critic = make_actor(config, 8), make_critic(config)
+    learners = jax.vmap(lambda k: actor.init(k, jnp.zeros((1, 27))))(
+        jax.random.split(jax.random.key(0), 5)
+    )
+    critic_params = critic.init(jax.random.key(1), jnp.zeros((1, 27)), jnp.zeros((1, 8)))
+    return dims, config, learners, critic_params
+
+
+def _triton_calls(fn, *args) -> int:
+    lowered = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",))
+    return lowered.as_text().count("xla.gpu.triton")
+
+
+def test_the_actor_step_lowers_to_triton():
+    """The ant-sized step of 5 vmapped learners lowers for a CUDA card: 4 Triton calls."""
+    dims, _, learners, critic_params = _ant_sized()
+    head = _head(dims, critic_params)
+    step = actor_step.make_actor_step(dims, lr=1e-3, max_action=1.0, precision=None,
+                                      interpret=False)
+
+    def one(params, obs):
+        state, loss = step(actor_step.init_padded(dims, params), head, obs)
+        return state.params, loss
+
+    assert _triton_calls(jax.vmap(one), learners, jnp.zeros((5, 100, 27))) == 4
+
+
+def test_the_critic_step_lowers_to_triton():
+    """The ant-sized twin-critic step lowers for a CUDA card: 5 Triton calls."""
+    dims, config, learners, critic_params = _ant_sized()
+    td3 = make_td3(config, make_actor(config, 8), make_critic(config))
+    step = critic_step.make_critic_step(dims, config, max_action=1.0, precision=None,
+                                        interpret=False)
+    actor = actor_step.pad_actor(dims, jax.tree.map(lambda x: x[0], learners))
+    batch = Transition(jnp.zeros((100, 27)), jnp.zeros((100, 8)), jnp.zeros(100),
+                       jnp.zeros((100, 27)), jnp.zeros(100))
+
+    def one(state):
+        return step(critic_step.to_padded(dims, state), actor, batch, jnp.zeros((100, 8)))
+
+    assert _triton_calls(one, td3.init_critic(critic_params)) == 5
+
+
+# --- the critic step ------------------------------------------------------------------------
+
+
+def _critic_batches(config, seed: int):
+    keys = jax.random.split(jax.random.key(seed), 5)
+    n, b = 3, config.batch_size
+    return [
+        Transition(
+            jax.random.normal(jax.random.fold_in(keys[0], i), (b, OBS)),
+            jax.random.uniform(jax.random.fold_in(keys[1], i), (b, ACTION), minval=-1, maxval=1),
+            jax.random.normal(jax.random.fold_in(keys[2], i), (b,)),
+            jax.random.normal(jax.random.fold_in(keys[3], i), (b, OBS)),
+            (jax.random.uniform(jax.random.fold_in(keys[4], i), (b,)) < 0.2).astype(jnp.float32),
+        )
+        for i in range(n)
+    ]
+
+
+@pytest.mark.parametrize("algo", ["cem_td3", "cem_ddpg"])
+def test_the_pallas_critic_step_is_td3_update_critic(algo):
+    """Three steps (TD3: twin heads, clipped target noise; DDPG: one head): parameters, their
+    targets and Adam's state within float32 rounding of `td3.update_critic_with_noise`'s."""
+    config = CONFIG.replace(algo=algo)
+    actor, critic, actor_params, critic_params, _ = _setup(config, seed=2)
+    td3 = make_td3(config, actor, critic)
+    batches = _critic_batches(config, seed=3)
+    noises = [td3.target_noise(jax.random.key(10 + i), config.batch_size)
+              if config.twin_critic else None for i in range(len(batches))]
+    dims = Dims.of(config, OBS, ACTION)
+    step = critic_step.make_critic_step(dims, config, max_action=1.0, precision=None,
+                                        interpret=True)
+
+    def xla(state):
+        losses = []
+        for batch, noise in zip(batches, noises, strict=True):
+            state, loss = td3.update_critic_with_noise(noise, state, actor_params, batch)
+            losses.append(loss)
+        return state, jnp.stack(losses)
+
+    def pallas(state):
+        padded, actor_padded, losses = critic_step.to_padded(dims, state), None, []
+        actor_padded = actor_step.pad_actor(dims, actor_params)
+        for batch, noise in zip(batches, noises, strict=True):
+            padded, loss = step(padded, actor_padded, batch, noise)
+            losses.append(loss)
+        return critic_step.from_padded(dims, padded, state), jnp.stack(losses)
+
+    start = td3.init_critic(critic_params)
+    (want, want_losses), (got, got_losses) = jax.jit(xla)(start), jax.jit(pallas)(start)
+    np.testing.assert_allclose(got_losses, want_losses, rtol=1e-5)
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for (path, w), g, s in zip(jax.tree_util.tree_leaves_with_path(want), jax.tree.leaves(got),
+                               jax.tree.leaves(start), strict=True):
+        # Within 0.1% of how far the step moved it, or the last bits of its value (the
+        # targets move by tau times the parameters' steps).
+        scale = float(np.abs(np.asarray(w) - np.asarray(s)).max())
+        np.testing.assert_allclose(g, w, rtol=1e-6, atol=1e-3 * scale + 1e-12,
+                                   err_msg=jax.tree_util.keystr(path))
+
+
+def test_a_cem_td3_run_with_both_pallas_steps_follows_the_xla_run():
+    """Three generations of CEM-TD3 (two of them learning): the same losses and fitness to
+    float32 rounding, so the kernels sit in the schedule where `td3`'s steps do."""
+    from cemrl_jax import make_train
+
+    config = tiny_config(actor_hidden=(16, 16), total_steps=300, start_steps=100)
+    runs = {
+        impl: jax.jit(make_train(config.replace(actor_step_impl=impl, critic_step_impl=impl)))(
+            jax.random.key(0)
+        )
+        for impl in ("xla", "pallas")
+    }
+    (_, xla), (_, pallas) = runs["xla"], runs["pallas"]
+    assert float(np.asarray(xla["critic_steps"]).max()) > 0  # learning generations ran
+    np.testing.assert_allclose(pallas["actor_loss"], xla["actor_loss"], rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(pallas["critic_loss"], xla["critic_loss"], rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(pallas["fitness_mean"], xla["fitness_mean"], rtol=1e-3, atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"actor_step_impl": "triton"}, "actor_step_impl='triton' must be one of"),
+        ({"critic_step_impl": "pallas", "critic_hidden": (8, 8, 8)}, "two hidden layers"),
+        ({"critic_step_impl": "pallas", "flat_optimizer": True}, "flat_optimizer=false"),
+        ({"critic_step_impl": "pallas", "algo": "td3"}, "algo=td3 needs critic_step_impl=xla"),
+        ({"actor_step_impl": "pallas", "actor_hidden": (16,)}, "two hidden layers"),
+        ({"actor_step_impl": "pallas", "actor_activation": "relu"}, "actor_activation=tanh"),
+        ({"actor_step_impl": "pallas", "algo": "td3"}, "algo=td3 needs actor_step_impl=xla"),
+        (  # ERL's defaults bring a layer norm
+            {"actor_step_impl": "pallas", "algo": "erl", "layer_norm": False},
+            "algo=erl needs actor_step_impl=xla",
+        ),
+    ],
+)
+def test_what_the_kernels_cannot_run_fails_at_config(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        Config(env="toy", **overrides)
