@@ -64,68 +64,96 @@ def init_padded(dims: Dims, actor_params) -> PaddedActor:
     return PaddedActor(params, zeros, zeros, jnp.zeros((), jnp.int32))
 
 
-def actor_forward(dot, s, w1, b1, w2, b2, w3, b3, h2_out=None):
-    """pi(s) / max_action for ROWS rows: (h1 [ROWS, H1], u = tanh(a3) [ROWS, A]); h2 is stored
-    in `h2_out` if given."""
-    h1 = jnp.tanh(dot(s, w1[...]) + b1[...])
+def actor_forward(dot, barrier, obs, w1, b1, w2, b2, w3, b3, h1_out, h2_out=None):
+    """pi(s) / max_action for this program's ROWS rows: u = tanh(a3) [ROWS, A]. h1 goes to
+    `h1_out` (read back by the next layer), h2 to `h2_out` if given."""
+    n_obs, n_h1, n_h2 = w1.shape[0], w1.shape[1], w2.shape[1]
 
-    def h2_chunk(j, a3):
+    def layer_1(cols):
+        z = common.k_sum(dot, lambda k: obs[:, k], lambda k: w1[k, cols], n_obs,
+                         jnp.zeros((ROWS, common.COLS)))
+        h1_out[:, cols] = jnp.tanh(z + b1[:, cols])
+
+    common.for_chunks(n_h1, layer_1)
+    barrier()  # h1, stored by this program's threads, is read by all of them
+
+    def layer_2(j, a3):
         cols = chunk(j)
-        h2_j = jnp.tanh(dot(h1, w2[:, cols]) + b2[:, cols])  # [ROWS, COLS]
+        z = common.k_sum(dot, lambda k: h1_out[:, k], lambda k: w2[k, cols], n_h1,
+                         jnp.zeros((ROWS, common.COLS)))
+        h2_j = jnp.tanh(z + b2[:, cols])  # [ROWS, COLS]
         if h2_out is not None:
             h2_out[:, cols] = h2_j
         return a3 + dot(h2_j, w3[cols, :])
 
-    n_chunks = w2.shape[1] // common.COLS
-    a3 = lax.fori_loop(0, n_chunks, h2_chunk, jnp.zeros((ROWS, w3.shape[1]), jnp.float32))
-    return h1, jnp.tanh(a3 + b3[...])
+    a3 = lax.fori_loop(0, n_h2 // common.COLS, layer_2, jnp.zeros((ROWS, w3.shape[1])))
+    return jnp.tanh(a3 + b3[...])
 
 
 def _rows_kernel(
     obs, w1, b1, w2, b2, w3, b3, v1, c1, v2, c2, v3, c3,  # inputs
     q_out, h1_out, h2_out, da1_out, da2_out, da3_out,  # outputs, blocks of ROWS rows
+    g1_out, dz2_out,  # scratch: the critic's, read back by this program
     *, batch: int, max_action: float, precision, barrier,
 ):  # fmt: skip
+    """Every hidden-layer-wide array goes through memory (this program's block of an output),
+    and every matmul runs over COLS x COLS tiles (`common.k_sum`): no operand wider than a tile
+    lives in registers."""
     dot, dot_t = common.dots(precision)
     n_obs, n_act = obs.shape[1], w3.shape[1]
-    s = obs[...]  # [ROWS, O]
-    h1, u = actor_forward(dot, s, w1, b1, w2, b2, w3, b3, h2_out)
-    h1_out[...] = h1
+    n_c1, n_c2 = v2.shape
+    zeros = jnp.zeros((ROWS, common.COLS))
+    u = actor_forward(dot, barrier, obs, w1, b1, w2, b2, w3, b3, h1_out, h2_out)
     action = max_action * u  # [ROWS, A]; 0 in padded action columns
+    action_rows = pl.ds(n_obs, n_act)  # of the critic's first layer (obs rows: [0, n_obs))
 
-    # Critic head 1: z1 from the obs rows and the action rows of its first layer.
-    v1a = v1[pl.ds(n_obs, n_act), :]  # [A, C1]
-    g1 = leaky(dot(s, v1[pl.ds(0, n_obs), :]) + dot(action, v1a) + c1[...])  # [ROWS, C1]
+    def critic_1(cols):  # critic head 1's first layer on (s, pi(s))
+        # the obs rows of v1 are its first n_obs rows
+        z = common.k_sum(dot, lambda k: obs[:, k], lambda k: v1[k, cols], n_obs,
+                         dot(action, v1[action_rows, cols]))
+        g1_out[:, cols] = leaky(z + c1[:, cols])
+
+    common.for_chunks(n_c1, critic_1)
+    barrier()
     # dL/dq = -1/B on real rows, in column 0 of the [ROWS, 16] layout of v3 ([C2, 16]).
     col0 = lax.broadcasted_iota(jnp.int32, (ROWS, v3.shape[1]), 1) == 0
     dq = jnp.where(common.batch_mask(batch) & col0, -1.0 / batch, 0.0)
 
-    def critic_chunk(j, carry):
-        q, dg1 = carry
+    def critic_2(j, q):  # its second layer, with dL/dz2 (dL/dq does not depend on q)
         cols = chunk(j)
-        z2_j = dot(g1, v2[:, cols]) + c2[:, cols]  # [ROWS, COLS]
-        q = q + dot(leaky(z2_j), v3[cols, :])  # [ROWS, 16], column 0
-        dz2_j = dot_t(dq, v3[cols, :]) * leaky_slope(z2_j)
-        return q, dg1 + dot_t(dz2_j, v2[:, cols])
+        z2 = common.k_sum(dot, lambda k: g1_out[:, k], lambda k: v2[k, cols], n_c1, zeros)
+        z2 = z2 + c2[:, cols]  # [ROWS, COLS]
+        dz2_out[:, cols] = dot_t(dq, v3[cols, :]) * leaky_slope(z2)
+        return q + dot(leaky(z2), v3[cols, :])  # [ROWS, 16], column 0
 
-    n_c2 = v2.shape[1] // common.COLS
-    q, dg1 = lax.fori_loop(0, n_c2, critic_chunk, (jnp.zeros(dq.shape), jnp.zeros(g1.shape)))
+    q = lax.fori_loop(0, n_c2 // common.COLS, critic_2, jnp.zeros(dq.shape))
     q_out[...] = jnp.sum(jnp.where(col0, q + c3[...], 0.0), axis=1)
-    dz1 = dg1 * leaky_slope(g1)
-    da3 = dot_t(dz1, v1a) * (max_action * (1.0 - u * u))  # [ROWS, A]
+    barrier()
+
+    def critic_back(c, da3):  # dL/dz1 a chunk at a time, into dL/da [ROWS, A]
+        cols = chunk(c)
+        dg1 = common.k_sum(dot_t, lambda k: dz2_out[:, k], lambda k: v2[cols, k], n_c2, zeros)
+        dz1 = dg1 * leaky_slope(g1_out[:, cols])
+        return da3 + dot_t(dz1, v1[action_rows, cols])
+
+    da3 = lax.fori_loop(0, n_c1 // common.COLS, critic_back, jnp.zeros(u.shape))
+    da3 = da3 * (max_action * (1.0 - u * u))  # through tanh and the action scale
     da3_out[...] = da3
-    barrier()  # h1 and h2 were stored by other threads of this program
 
-    def actor_back(j, dh1):
-        cols = chunk(j)
-        h2_j = h2_out[:, cols]
-        da2_j = dot_t(da3, w3[cols, :]) * (1.0 - h2_j * h2_j)  # [ROWS, COLS]
-        da2_out[:, cols] = da2_j
-        return dh1 + dot_t(da2_j, w2[:, cols])
+    def actor_back_2(cols):
+        h2 = h2_out[:, cols]
+        da2_out[:, cols] = dot_t(da3, w3[cols, :]) * (1.0 - h2 * h2)  # [ROWS, COLS]
 
-    dh1 = lax.fori_loop(0, w2.shape[1] // common.COLS, actor_back, jnp.zeros(h1.shape))
-    h1 = h1_out[...]  # read back rather than kept in registers through both passes
-    da1_out[...] = dh1 * (1.0 - h1 * h1)
+    n_h1, n_h2 = w2.shape
+    common.for_chunks(n_h2, actor_back_2)
+    barrier()
+
+    def actor_back_1(cols):
+        dh1 = common.k_sum(dot_t, lambda k: da2_out[:, k], lambda k: w2[cols, k], n_h2, zeros)
+        h1 = h1_out[:, cols]
+        da1_out[:, cols] = dh1 * (1.0 - h1 * h1)
+
+    common.for_chunks(n_h1, actor_back_1)
 
 
 ACTOR_KEYS = ("w1", "b1", "w2", "b2", "w3", "b3")
@@ -140,7 +168,7 @@ def make_actor_step(dims: Dims, *, lr: float, max_action: float, precision, inte
     layer_update = common.make_layer_update(adam, precision, interpret)
     kernel = functools.partial(_rows_kernel, batch=dims.batch, max_action=max_action,
                                precision=precision, barrier=common.barrier(interpret))
-    widths = [p["H1"], p["H2"], p["H1"], p["H2"], p["A"]]  # h1, h2, da1, da2, da3
+    widths = [p["H1"], p["H2"], p["H1"], p["H2"], p["A"], p["C1"], p["C2"]]  # h1 .. da3, g1, dz2
 
     def rows_call(obs, actor, head):
         def row_block(width):
@@ -162,7 +190,7 @@ def make_actor_step(dims: Dims, *, lr: float, max_action: float, precision, inte
 
     def step(state: PaddedActor, head: dict, obs):
         obs = pad_to(obs, (p["B"], p["O"]))
-        q, h1, h2, da1, da2, da3 = rows_call(obs, state.params, head)
+        q, h1, h2, da1, da2, da3, _, _ = rows_call(obs, state.params, head)
         count = state.count + 1
         bc = common.bias_correction(adam, count)
         new, mu, nu = dict(state.params), dict(state.mu), dict(state.nu)

@@ -102,9 +102,30 @@ def leaky_slope(z):  # also right for leaky(z) in place of z: it has z's sign
     return jnp.where(z > 0, 1.0, LEAK)
 
 
-def chunk(j):
-    """Columns [j * COLS, (j + 1) * COLS)."""
-    return pl.ds(pl.multiple_of(j * COLS, COLS), COLS)
+def chunk(j, size: int = COLS):
+    """Indices [j * size, (j + 1) * size)."""
+    return pl.ds(pl.multiple_of(j * size, size), size)
+
+
+def k_sum(dot, a, b, k: int, init):
+    """sum over chunks ks of `k` (COLS wide, or all of k if narrower) of dot(a(ks), b(ks)).
+
+    `a`, `b` load a chunk's tiles from refs, so no operand wider than COLS lives in registers
+    (Triton keeps a dot's operands there whole): the rows kernels' matmuls all go this way.
+    """
+    size = min(COLS, k)
+    return lax.fori_loop(0, k // size, lambda i, acc: acc + dot(a(chunk(i, size)),
+                                                                 b(chunk(i, size))), init)
+
+
+def for_chunks(n: int, body) -> None:
+    """body(cols) for every COLS-wide chunk of n columns."""
+
+    def run(j, carry):
+        body(chunk(j))
+        return carry
+
+    lax.fori_loop(0, n // COLS, run, 0)
 
 
 def batch_mask(batch: int):

@@ -101,34 +101,44 @@ def from_padded(dims: Dims, padded: PaddedCritic, like) -> Any:
     )
 
 
-def _head_q(dot, s, action, v1, c1, v2, c2, v3, c3, col0, head: int):
-    """Q of head `head` of the stacked [num_critics, ...] refs for ROWS rows, [ROWS]."""
+def _head_q(dot, barrier, s, action, v1, c1, v2, c2, v3, c3, g1_out, head: int):
+    """Q of head `head` of the stacked [num_critics, ...] refs for this program's rows, [ROWS];
+    `s` is the obs ref, `g1_out` scratch for the head's first layer."""
     n_obs, n_act = s.shape[1], action.shape[1]
-    z1 = (dot(s, v1[head, pl.ds(0, n_obs), :]) + dot(action, v1[head, pl.ds(n_obs, n_act), :])
-          + c1[head])
-    g1 = leaky(z1)
+    n_c1, n_c2 = v2.shape[1:]
+    zeros = jnp.zeros((ROWS, common.COLS))
 
-    def q_chunk(j, q):
+    def layer_1(cols):
+        z = common.k_sum(dot, lambda k: s[:, k], lambda k: v1[head, k, cols], n_obs,
+                         dot(action, v1[head, pl.ds(n_obs, n_act), cols]))
+        g1_out[:, cols] = leaky(z + c1[head, :, cols])
+
+    barrier()  # every thread is done with the previous head's g1
+    common.for_chunks(n_c1, layer_1)
+    barrier()
+
+    def layer_2(j, q):
         cols = chunk(j)
-        return q + dot(leaky(dot(g1, v2[head, :, cols]) + c2[head, :, cols]), v3[head, cols, :])
+        z2 = common.k_sum(dot, lambda k: g1_out[:, k], lambda k: v2[head, k, cols], n_c1, zeros)
+        return q + dot(leaky(z2 + c2[head, :, cols]), v3[head, cols, :])
 
-    q = lax.fori_loop(0, v2.shape[2] // common.COLS, q_chunk, jnp.zeros(col0.shape))
+    col0 = lax.broadcasted_iota(jnp.int32, (ROWS, OUT), 1) == 0
+    q = lax.fori_loop(0, n_c2 // common.COLS, layer_2, jnp.zeros(col0.shape))
     return jnp.sum(jnp.where(col0, q + c3[head], 0.0), axis=1)
 
 
 def _target_kernel(
     next_obs, noise, reward, done, w1, b1, w2, b2, w3, b3, v1, c1, v2, c2, v3, c3,  # inputs
     y_out,  # output [ROWS]
-    *, num_critics: int, max_action: float, discount: float, twin: bool, precision,
+    h1_out, g1_out,  # scratch
+    *, num_critics: int, max_action: float, discount: float, twin: bool, precision, barrier,
 ):  # fmt: skip
     dot, _ = common.dots(precision)
-    s = next_obs[...]
-    _, u = actor_forward(dot, s, w1, b1, w2, b2, w3, b3)
+    u = actor_forward(dot, barrier, next_obs, w1, b1, w2, b2, w3, b3, h1_out)
     action = max_action * u
     if twin:
         action = jnp.clip(action + noise[...], -max_action, max_action)
-    col0 = lax.broadcasted_iota(jnp.int32, (ROWS, OUT), 1) == 0
-    qs = [_head_q(dot, s, action, v1, c1, v2, c2, v3, c3, col0, head=j)
+    qs = [_head_q(dot, barrier, next_obs, action, v1, c1, v2, c2, v3, c3, g1_out, head=j)
           for j in range(num_critics)]
     next_q = functools.reduce(jnp.minimum, qs)
     y_out[...] = reward[...] + discount * (1.0 - done[...]) * next_q
@@ -139,33 +149,44 @@ def _rows_kernel(
     q_out, g1_out, g2_out, dz1_out, dz2_out, dq_out,  # outputs, blocks of ROWS rows
     *, batch: int, precision, barrier,
 ):  # fmt: skip
+    """As the actor's rows kernel: hidden-layer-wide arrays through memory, tiled matmuls."""
     dot, dot_t = common.dots(precision)
-    g1 = leaky(dot(x[...], v1[...]) + c1[...])  # [ROWS, C1]
-    g1_out[...] = g1
+    n_x, (n_c1, n_c2) = x.shape[1], v2.shape
+    zeros = jnp.zeros((ROWS, common.COLS))
+
+    def layer_1(cols):
+        z = common.k_sum(dot, lambda k: x[:, k], lambda k: v1[k, cols], n_x, zeros)
+        g1_out[:, cols] = leaky(z + c1[:, cols])
+
+    common.for_chunks(n_c1, layer_1)
+    barrier()
     col0 = lax.broadcasted_iota(jnp.int32, (ROWS, OUT), 1) == 0
 
-    def forward_chunk(j, q):
+    def layer_2(j, q):
         cols = chunk(j)
-        g2_j = leaky(dot(g1, v2[:, cols]) + c2[:, cols])  # [ROWS, COLS]
-        g2_out[:, cols] = g2_j
-        return q + dot(g2_j, v3[cols, :])
+        z2 = common.k_sum(dot, lambda k: g1_out[:, k], lambda k: v2[k, cols], n_c1, zeros)
+        g2 = leaky(z2 + c2[:, cols])  # [ROWS, COLS]
+        g2_out[:, cols] = g2
+        return q + dot(g2, v3[cols, :])
 
-    n_c2 = v2.shape[1] // common.COLS
-    q = lax.fori_loop(0, n_c2, forward_chunk, jnp.zeros(col0.shape))
+    q = lax.fori_loop(0, n_c2 // common.COLS, layer_2, jnp.zeros(col0.shape))
     q = jnp.sum(jnp.where(col0, q + c3[...], 0.0), axis=1)  # [ROWS]
     q_out[...] = q
     dq = jnp.where(common.batch_mask(batch) & col0, 2.0 * (q - y[...])[:, None] / batch, 0.0)
     dq_out[...] = dq  # [ROWS, 16], column 0
-    barrier()  # g1 and g2 were stored by other threads of this program
+    barrier()
 
-    def backward_chunk(j, dg1):
-        cols = chunk(j)
-        dz2_j = dot_t(dq, v3[cols, :]) * leaky_slope(g2_out[:, cols])  # [ROWS, COLS]
-        dz2_out[:, cols] = dz2_j
-        return dg1 + dot_t(dz2_j, v2[:, cols])
+    def back_2(cols):
+        dz2_out[:, cols] = dot_t(dq, v3[cols, :]) * leaky_slope(g2_out[:, cols])
 
-    dg1 = lax.fori_loop(0, n_c2, backward_chunk, jnp.zeros(g1.shape))
-    dz1_out[...] = dg1 * leaky_slope(g1_out[...])
+    common.for_chunks(n_c2, back_2)
+    barrier()
+
+    def back_1(cols):
+        dg1 = common.k_sum(dot_t, lambda k: dz2_out[:, k], lambda k: v2[cols, k], n_c2, zeros)
+        dz1_out[:, cols] = dg1 * leaky_slope(g1_out[:, cols])
+
+    common.for_chunks(n_c1, back_1)
 
 
 def make_critic_step(dims: Dims, config, *, max_action: float, precision, interpret: bool):
@@ -175,6 +196,7 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision, interp
     adam = common.AdamConst(config.critic_lr)
     layer_update = common.make_layer_update(adam, precision, interpret, tau=config.tau)
     backend = common.backend_params(interpret)
+    barrier = common.barrier(interpret)
     n_rows = p["B"] // ROWS
     twin = config.twin_critic
 
@@ -190,20 +212,23 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision, interp
         weights = [*(actor[k] for k in ACTOR_KEYS), *(target[k] for k in HEAD_KEYS)]
         kernel = functools.partial(
             _target_kernel, num_critics=target["v1"].shape[0], max_action=max_action,
-            discount=config.discount, twin=twin, precision=precision,
+            discount=config.discount, twin=twin, precision=precision, barrier=barrier,
         )
-        return pl.pallas_call(
+        y, _, _ = pl.pallas_call(
             kernel,
             grid=(n_rows,),
             in_specs=[row_block(p["O"]), row_block(p["A"]), row_block(), row_block(),
                       *(whole(w) for w in weights)],
-            out_specs=row_block(),
-            out_shape=jax.ShapeDtypeStruct((p["B"],), jnp.float32),
+            out_specs=[row_block(), row_block(p["H1"]), row_block(p["C1"])],
+            out_shape=[jax.ShapeDtypeStruct((p["B"],), jnp.float32),
+                       jax.ShapeDtypeStruct((p["B"], p["H1"]), jnp.float32),
+                       jax.ShapeDtypeStruct((p["B"], p["C1"]), jnp.float32)],
             **backend,
         )(next_obs, noise, reward, done, *weights)
+        return y
 
     rows_kernel = functools.partial(_rows_kernel, batch=dims.batch, precision=precision,
-                                    barrier=common.barrier(interpret))
+                                    barrier=barrier)
     widths = [p["C1"], p["C2"], p["C1"], p["C2"], OUT]  # g1, g2, dz1, dz2, dq
 
     def rows_call(x, y, head):  # one head; vmapped over heads below
