@@ -178,6 +178,17 @@ def test_the_critic_step_lowers_to_triton():
     assert _triton_calls(one, td3.init_critic(critic_params)) == 5
 
 
+def test_kernel_resources_finds_every_kernel_of_both_steps():
+    """`benchmarks.kernel_resources` takes each kernel's Triton IR as JAX lowers it."""
+    from benchmarks.kernel_resources import capture_triton_ir
+
+    kernels = capture_triton_ir(Config(env="toy"), 27, 8)
+    names = [name for name, _ in kernels]
+    assert names == ["actor rows_kernel", *["actor layer_kernel"] * 3, "critic target_kernel",
+                     "critic rows_kernel", *["critic layer_kernel"] * 3], names
+    assert all(ir.lstrip().startswith("module") and "tt.dot" in ir for _, ir in kernels)
+
+
 # --- the critic step ------------------------------------------------------------------------
 
 
