@@ -37,7 +37,7 @@ def capture_triton_ir(config: Config, obs: int, action: int) -> list[tuple[str, 
 
     from cemrl_jax.kernels import actor_step, critic_step
     from cemrl_jax.kernels.common import Dims
-    from cemrl_jax.networks import make_actor, make_critic
+    from cemrl_jax.networks import make_actor, make_critic, matmul_precision
     from cemrl_jax.replay import Transition
     from cemrl_jax.td3 import make_td3
 
@@ -46,7 +46,8 @@ def capture_triton_ir(config: Config, obs: int, action: int) -> list[tuple[str, 
     actor_params = actor.init(jax.random.key(0), jnp.zeros((1, obs)))
     critic_params = critic.init(jax.random.key(1), jnp.zeros((1, obs)), jnp.zeros((1, action)))
     td3 = make_td3(config, actor, critic)
-    kwargs = dict(max_action=1.0, precision=None, interpret=False)
+    kwargs = dict(max_action=1.0, precision=matmul_precision(config.matmul_precision),
+                  interpret=False)
     a_step = actor_step.make_actor_step(dims, lr=config.actor_lr, **kwargs)
     c_step = critic_step.make_critic_step(dims, config, **kwargs)
     head = jax.tree.map(lambda x: x[0], critic_step.pad_critic(dims, critic_params))

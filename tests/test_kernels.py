@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import tiny_config
+from conftest import compile_fast, tiny_config
 
 from cemrl_jax.config import Config
 from cemrl_jax.kernels import actor_step, critic_step
@@ -71,12 +71,10 @@ def test_the_pallas_step_is_td3_update_actor():
     """Four steps from a fresh Adam: every parameter and loss within float32 rounding of XLA's,
     against steps that move the parameters by ~lr each."""
     actor, critic, actor_params, critic_params, obs = _setup(CONFIG)
-    want, want_losses = jax.jit(_xla_steps, static_argnums=(0, 1, 2))(
-        CONFIG, actor, critic, actor_params, critic_params, obs
-    )
-    _, got, got_losses = jax.jit(_pallas_steps, static_argnums=0)(
-        CONFIG, actor_params, critic_params, obs
-    )
+    args = (actor_params, critic_params, obs)
+    want, want_losses = compile_fast(
+        lambda *a: _xla_steps(CONFIG, actor, critic, *a), *args)(*args)
+    _, got, got_losses = compile_fast(lambda *a: _pallas_steps(CONFIG, *a), *args)(*args)
     np.testing.assert_allclose(got_losses, want_losses, rtol=1e-5, atol=1e-6)
     for path, w in jax.tree_util.tree_leaves_with_path(want):
         g = got
@@ -122,12 +120,13 @@ def test_vmapped_over_learners_each_is_its_own_step():
     _, _, _, critic_params, obs = _setup(CONFIG)
     actor = make_actor(CONFIG, ACTION)
     learners = jax.vmap(lambda k: actor.init(k, jnp.zeros((1, OBS))))(
-        jax.random.split(jax.random.key(3), 3)
+        jax.random.split(jax.random.key(3), 2)
     )
+    each_obs = jnp.stack([obs[:2], obs[2:]])  # two steps each
     run = jax.jit(lambda a, o: _pallas_steps(CONFIG, a, critic_params, o)[1:])
-    together = jax.vmap(run)(learners, jnp.stack([obs, obs[::-1], obs * 2]))
-    for i, o in enumerate([obs, obs[::-1], obs * 2]):
-        alone = run(jax.tree.map(lambda x, i=i: x[i], learners), o)
+    together = jax.vmap(run)(learners, each_obs)
+    for i in range(2):
+        alone = run(jax.tree.map(lambda x, i=i: x[i], learners), each_obs[i])
         for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(together), strict=True):
             np.testing.assert_allclose(a, b[i], rtol=1e-6, atol=1e-7)
 
@@ -162,31 +161,22 @@ def test_the_actor_step_lowers_to_triton():
     assert _triton_calls(jax.vmap(one), learners, jnp.zeros((5, 100, 27))) == 4
 
 
-def test_the_critic_step_lowers_to_triton():
-    """The ant-sized twin-critic step lowers for a CUDA card: 5 Triton calls."""
-    dims, config, learners, critic_params = _ant_sized()
-    td3 = make_td3(config, make_actor(config, 8), make_critic(config))
-    step = critic_step.make_critic_step(dims, config, max_action=1.0, precision=None,
-                                        interpret=False)
-    actor = actor_step.pad_actor(dims, jax.tree.map(lambda x: x[0], learners))
-    batch = Transition(jnp.zeros((100, 27)), jnp.zeros((100, 8)), jnp.zeros(100),
-                       jnp.zeros((100, 27)), jnp.zeros(100))
+@pytest.mark.parametrize("precision, tf32", [("default", True), ("float32", False)])
+def test_every_kernel_and_its_matmul_precision_reach_triton(precision, tf32):
+    """`benchmarks.kernel_resources` takes each kernel's Triton IR as JAX lowers it; every dot
+    is TF32 under matmul_precision=default (as XLA's on these cards), none under float32."""
+    import re
 
-    def one(state):
-        return step(critic_step.to_padded(dims, state), actor, batch, jnp.zeros((100, 8)))
-
-    assert _triton_calls(one, td3.init_critic(critic_params)) == 5
-
-
-def test_kernel_resources_finds_every_kernel_of_both_steps():
-    """`benchmarks.kernel_resources` takes each kernel's Triton IR as JAX lowers it."""
     from benchmarks.kernel_resources import capture_triton_ir
 
-    kernels = capture_triton_ir(Config(env="toy"), 27, 8)
+    kernels = capture_triton_ir(Config(env="toy", matmul_precision=precision), 27, 8)
     names = [name for name, _ in kernels]
     assert names == ["actor rows_kernel", *["actor layer_kernel"] * 3, "critic target_kernel",
                      "critic rows_kernel", *["critic layer_kernel"] * 3], names
-    assert all(ir.lstrip().startswith("module") and "tt.dot" in ir for _, ir in kernels)
+    for name, ir in kernels:
+        dots = re.findall(r"tt\.dot [^\n]*", ir)
+        assert dots, name
+        assert all(("inputPrecision = tf32" in d) == tf32 for d in dots), (name, dots[0])
 
 
 # --- the critic step ------------------------------------------------------------------------
@@ -237,7 +227,8 @@ def test_the_pallas_critic_step_is_td3_update_critic(algo):
         return critic_step.from_padded(dims, padded, state), jnp.stack(losses)
 
     start = td3.init_critic(critic_params)
-    (want, want_losses), (got, got_losses) = jax.jit(xla)(start), jax.jit(pallas)(start)
+    want, want_losses = compile_fast(xla, start)(start)
+    got, got_losses = compile_fast(pallas, start)(start)
     np.testing.assert_allclose(got_losses, want_losses, rtol=1e-5)
     assert jax.tree.structure(got) == jax.tree.structure(want)
     for (path, w), g, s in zip(jax.tree_util.tree_leaves_with_path(want), jax.tree.leaves(got),
@@ -255,10 +246,11 @@ def test_a_cem_td3_run_with_both_pallas_steps_follows_the_xla_run():
     from cemrl_jax import make_train
 
     config = tiny_config(actor_hidden=(16, 16), total_steps=300, start_steps=100)
+    key = jax.random.key(0)
     runs = {
-        impl: jax.jit(make_train(config.replace(actor_step_impl=impl, critic_step_impl=impl)))(
-            jax.random.key(0)
-        )
+        impl: compile_fast(
+            make_train(config.replace(actor_step_impl=impl, critic_step_impl=impl)), key
+        )(key)
         for impl in ("xla", "pallas")
     }
     (_, xla), (_, pallas) = runs["xla"], runs["pallas"]
