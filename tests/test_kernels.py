@@ -1,10 +1,10 @@
 """`actor_step_impl` / `critic_step_impl = pallas`: the hand-written steps against `td3`'s.
 
 On a CPU the kernels run in Pallas' interpreter, the same program the GPU compiles apart from
-the tiles' arithmetic, so these tests hold the maths: the padded layouts, the fused forward and
-backward passes, the bias and weight gradients, Adam, the Polyak update. The lowering tests
-lower the paper-sized steps for a CUDA card (no GPU needed), which catches what Triton cannot
-express.
+the tiles' arithmetic; on a GPU the same tests run the compiled kernels. They hold the maths:
+the padded layouts, the fused forward and backward passes, the bias and weight gradients, Adam,
+the Polyak update. The lowering tests lower the paper-sized steps for a CUDA card (no GPU
+needed), which catches what Triton cannot express.
 """
 
 from __future__ import annotations
@@ -18,13 +18,18 @@ from conftest import compile_fast, tiny_config
 from cemrl_jax.config import Config
 from cemrl_jax.kernels import actor_step, critic_step
 from cemrl_jax.kernels.common import Dims
-from cemrl_jax.networks import make_actor, make_critic
+from cemrl_jax.networks import make_actor, make_critic, matmul_precision
 from cemrl_jax.replay import Transition
 from cemrl_jax.td3 import make_td3
 
 # Odd sizes on purpose: every axis is padded (obs 5 -> 16, hidden 24 -> 64, batch 20 -> 32).
 OBS, ACTION = 5, 3
-CONFIG = Config(env="toy", actor_hidden=(24, 20), critic_hidden=(20, 12), batch_size=20)
+# Exact float32 matmuls (on a CPU the same as the default): on a GPU, where these tests run the
+# Triton kernels themselves, the default's TF32 would round both sides differently.
+CONFIG = Config(env="toy", actor_hidden=(24, 20), critic_hidden=(20, 12), batch_size=20,
+                matmul_precision="float32")
+ON_GPU = jax.default_backend() == "gpu"  # else Pallas' interpreter
+EXACT = matmul_precision("float32")
 
 
 def _setup(config: Config, seed: int = 0):
@@ -57,7 +62,7 @@ def _head(dims, critic_params):
 def _pallas_steps(config, actor_params, critic_params, obs):
     dims = Dims.of(config, OBS, ACTION)
     step = actor_step.make_actor_step(
-        dims, lr=config.actor_lr, max_action=1.0, precision=None, interpret=True
+        dims, lr=config.actor_lr, max_action=1.0, precision=EXACT, interpret=not ON_GPU
     )
     head = _head(dims, critic_params)
     state, losses = actor_step.init_padded(dims, actor_params), []
@@ -208,8 +213,8 @@ def test_the_pallas_critic_step_is_td3_update_critic(algo):
     noises = [td3.target_noise(jax.random.key(10 + i), config.batch_size)
               if config.twin_critic else None for i in range(len(batches))]
     dims = Dims.of(config, OBS, ACTION)
-    step = critic_step.make_critic_step(dims, config, max_action=1.0, precision=None,
-                                        interpret=True)
+    step = critic_step.make_critic_step(dims, config, max_action=1.0, precision=EXACT,
+                                        interpret=not ON_GPU)
 
     def xla(state):
         losses = []
@@ -245,7 +250,8 @@ def test_a_cem_td3_run_with_both_pallas_steps_follows_the_xla_run():
     float32 rounding, so the kernels sit in the schedule where `td3`'s steps do."""
     from cemrl_jax import make_train
 
-    config = tiny_config(actor_hidden=(16, 16), total_steps=300, start_steps=100)
+    config = tiny_config(actor_hidden=(16, 16), total_steps=300, start_steps=100,
+                         matmul_precision="float32")
     key = jax.random.key(0)
     runs = {
         impl: compile_fast(

@@ -5,10 +5,14 @@ head 1, 2 hidden leaky-ReLU layers): L_pi = -mean Q_1(s, pi(s)), then Adam.
 
   rows kernel    grid: blocks of ROWS batch rows. The forward pass through the actor and critic
                  head 1 and the backward pass to the actor's pre-activation gradients (da1, da2,
-                 da3), in one launch: dL/dq = -1/B does not depend on q, so the critic's
-                 backward runs in the same pass over its second layer as its forward, a COLS-wide
-                 chunk of the layer at a time.
+                 da3), in one launch; dL/dq = -1/B does not depend on q, so dL/dz2 comes out of
+                 the critic's forward pass.
   layer kernels  one per actor layer (`common.make_layer_update`): dW = X^T dY and Adam.
+
+In the rows kernels (this one and the critic's) every hidden-layer-wide array goes through
+memory, the program's block of an output, and every matmul runs over COLS x COLS tiles loaded
+from refs (`common.k_sum`): Triton keeps a dot's operands in registers whole, so wider operands
+spill (`python -m benchmarks.kernel_resources` reports registers and spills).
 """
 
 from __future__ import annotations
