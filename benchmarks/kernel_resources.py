@@ -6,7 +6,7 @@ kernel's Triton IR to PTX and SASS with the `triton` package (`pip install trito
 brings its own `ptxas`), and prints what each kernel uses per thread and per program:
 
     python -m benchmarks.kernel_resources --obs 27 --action 8       # ant's sizes, sm_90
-    python -m benchmarks.kernel_resources --cc 80 --num-warps 8     # another card, more warps
+    python -m benchmarks.kernel_resources --cc 80 --set kernel_warps=8   # another card, more warps
 
 A kernel that spills registers or needs more shared memory than the card has (227 KiB on an
 H100) will be slow or fail on it; this finds out before any device time is spent. The
@@ -36,7 +36,7 @@ def capture_triton_ir(config: Config, obs: int, action: int) -> list[tuple[str, 
     from jax._src.pallas.triton import pallas_call_registration as registration
 
     from cemrl_jax.kernels import actor_step, critic_step
-    from cemrl_jax.kernels.common import Dims
+    from cemrl_jax.kernels.common import Backend, Dims
     from cemrl_jax.networks import make_actor, make_critic, matmul_precision
     from cemrl_jax.replay import Transition
     from cemrl_jax.td3 import make_td3
@@ -47,7 +47,7 @@ def capture_triton_ir(config: Config, obs: int, action: int) -> list[tuple[str, 
     critic_params = critic.init(jax.random.key(1), jnp.zeros((1, obs)), jnp.zeros((1, action)))
     td3 = make_td3(config, actor, critic)
     kwargs = dict(max_action=1.0, precision=matmul_precision(config.matmul_precision),
-                  interpret=False)
+                  backend=Backend(False, config.kernel_warps, config.kernel_stages))
     a_step = actor_step.make_actor_step(dims, lr=config.actor_lr, **kwargs)
     c_step = critic_step.make_critic_step(dims, config, **kwargs)
     head = jax.tree.map(lambda x: x[0], critic_step.pad_critic(dims, critic_params))
@@ -115,8 +115,6 @@ def main(argv=None):
     parser.add_argument("--obs", type=int, default=27, help="observation size (ant: 27)")
     parser.add_argument("--action", type=int, default=8, help="action size (ant: 8)")
     parser.add_argument("--cc", type=int, default=90, help="compute capability (H100/H200: 90)")
-    parser.add_argument("--num-warps", type=int, default=4)
-    parser.add_argument("--num-stages", type=int, default=1)
     args = parser.parse_args(argv)
     try:
         import triton
@@ -128,10 +126,11 @@ def main(argv=None):
         kernels = capture_triton_ir(config, args.obs, args.action)
     rows = []
     for name, ir in kernels:
-        rows.append({"kernel": name, **compile_kernel(ir, args.cc, args.num_warps,
-                                                      args.num_stages)})
+        rows.append({"kernel": name, **compile_kernel(ir, args.cc, config.kernel_warps,
+                                                      config.kernel_stages)})
     print(f"offline compile: triton {triton.__version__} for sm_{args.cc}, "
-          f"num_warps={args.num_warps}, num_stages={args.num_stages} | jax {jax.__version__} | "
+          f"kernel_warps={config.kernel_warps}, kernel_stages={config.kernel_stages} | "
+          f"jax {jax.__version__} | "
           f"obs {args.obs}, action {args.action}, actor {config.actor_hidden}, "
           f"critic {config.critic_hidden}, batch {config.batch_size}")
     print(table(rows, ["kernel", "registers", "spill_stores_B", "spill_loads_B", "shared_KiB"]))

@@ -106,6 +106,9 @@ class Config:
     # critic's with flat_optimizer=false; on a CPU they run in Pallas' interpreter)
     actor_step_impl: str = "xla"
     critic_step_impl: str = "xla"  # the same choice for the critic blocks' steps
+    # Triton's options for the pallas steps' kernels on a GPU (the same results whatever they are)
+    kernel_warps: int = 4  # Triton warps per program of the pallas steps' kernels
+    kernel_stages: int = 2  # Triton stages of pipelined loads in those kernels' tile loops
     # --- TD3 ----------------------------------------------------------------------------------
     actor_lr: float = 1e-3  # Adam learning rate of the learners (a fresh Adam each generation)
     critic_lr: float = 1e-3  # Adam learning rate of the shared critic
@@ -370,6 +373,9 @@ def _check_values(c: Config) -> None:
                 c.actor_activation == "tanh" and not c.layer_norm,
                 f"{name}=pallas needs actor_activation=tanh and layer_norm=false",
             )
+    _require(c.kernel_warps in (1, 2, 4, 8, 16), f"kernel_warps={c.kernel_warps} must be one of "
+             "1, 2, 4, 8, 16")
+    _require(1 <= c.kernel_stages <= 4, f"kernel_stages={c.kernel_stages} must be in [1, 4]")
     _require(
         c.critic_step_impl == "xla" or not c.flat_optimizer,
         "critic_step_impl=pallas keeps the critic's Adam state per layer: flat_optimizer=false",

@@ -41,7 +41,7 @@ EXIT_USAGE, EXIT_IO = 2, 4
 # The solver-loop and CUDA-graph choices are how a result is computed, not which one (config.py).
 SAME_RESULTS = (
     "loop_unroll", "flat_optimizer", "presample_draws", "max_generations", "warp_fuse_frames",
-    "linesearch", "pg_loop", "warp_graph_mode",
+    "linesearch", "pg_loop", "warp_graph_mode", "kernel_warps", "kernel_stages",
 )
 
 

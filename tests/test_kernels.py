@@ -17,7 +17,7 @@ from conftest import compile_fast, tiny_config
 
 from cemrl_jax.config import Config
 from cemrl_jax.kernels import actor_step, critic_step
-from cemrl_jax.kernels.common import Dims
+from cemrl_jax.kernels.common import Backend, Dims
 from cemrl_jax.networks import make_actor, make_critic, matmul_precision
 from cemrl_jax.replay import Transition
 from cemrl_jax.td3 import make_td3
@@ -28,7 +28,8 @@ OBS, ACTION = 5, 3
 # Triton kernels themselves, the default's TF32 would round both sides differently.
 CONFIG = Config(env="toy", actor_hidden=(24, 20), critic_hidden=(20, 12), batch_size=20,
                 matmul_precision="float32")
-ON_GPU = jax.default_backend() == "gpu"  # else Pallas' interpreter
+ON_GPU = jax.default_backend() == "gpu"
+BACKEND = Backend(interpret=not ON_GPU)  # Triton on a GPU, else Pallas' interpreter
 EXACT = matmul_precision("float32")
 
 
@@ -62,7 +63,7 @@ def _head(dims, critic_params):
 def _pallas_steps(config, actor_params, critic_params, obs):
     dims = Dims.of(config, OBS, ACTION)
     step = actor_step.make_actor_step(
-        dims, lr=config.actor_lr, max_action=1.0, precision=EXACT, interpret=not ON_GPU
+        dims, lr=config.actor_lr, max_action=1.0, precision=EXACT, backend=BACKEND
     )
     head = _head(dims, critic_params)
     state, losses = actor_step.init_padded(dims, actor_params), []
@@ -157,7 +158,7 @@ def test_the_actor_step_lowers_to_triton():
     dims, _, learners, critic_params = _ant_sized()
     head = _head(dims, critic_params)
     step = actor_step.make_actor_step(dims, lr=1e-3, max_action=1.0, precision=None,
-                                      interpret=False)
+                                      backend=Backend(interpret=False))
 
     def one(params, obs):
         state, loss = step(actor_step.init_padded(dims, params), head, obs)
@@ -214,7 +215,7 @@ def test_the_pallas_critic_step_is_td3_update_critic(algo):
               if config.twin_critic else None for i in range(len(batches))]
     dims = Dims.of(config, OBS, ACTION)
     step = critic_step.make_critic_step(dims, config, max_action=1.0, precision=EXACT,
-                                        interpret=not ON_GPU)
+                                        backend=BACKEND)
 
     def xla(state):
         losses = []
@@ -272,6 +273,8 @@ def test_a_cem_td3_run_with_both_pallas_steps_follows_the_xla_run():
         ({"actor_step_impl": "triton"}, "actor_step_impl='triton' must be one of"),
         ({"critic_step_impl": "pallas", "critic_hidden": (8, 8, 8)}, "two hidden layers"),
         ({"critic_step_impl": "pallas", "flat_optimizer": True}, "flat_optimizer=false"),
+        ({"kernel_warps": 3}, "kernel_warps=3 must be one of"),
+        ({"kernel_stages": 0}, "kernel_stages=0 must be in"),
         ({"critic_step_impl": "pallas", "algo": "td3"}, "algo=td3 needs critic_step_impl=xla"),
         ({"actor_step_impl": "pallas", "actor_hidden": (16,)}, "two hidden layers"),
         ({"actor_step_impl": "pallas", "actor_activation": "relu"}, "actor_activation=tanh"),

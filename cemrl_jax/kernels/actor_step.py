@@ -164,14 +164,15 @@ ACTOR_KEYS = ("w1", "b1", "w2", "b2", "w3", "b3")
 HEAD_KEYS = ("v1", "c1", "v2", "c2", "v3", "c3")
 
 
-def make_actor_step(dims: Dims, *, lr: float, max_action: float, precision, interpret: bool):
+def make_actor_step(dims: Dims, *, lr: float, max_action: float, precision,
+                    backend: common.Backend):
     """`step(PaddedActor, critic head [critic_step.pad_critic's, one head], obs [B, obs])
     -> (PaddedActor, loss)`."""
     p = dims.padded
     adam = common.AdamConst(lr)
-    layer_update = common.make_layer_update(adam, precision, interpret)
+    layer_update = common.make_layer_update(adam, precision, backend)
     kernel = functools.partial(_rows_kernel, batch=dims.batch, max_action=max_action,
-                               precision=precision, barrier=common.barrier(interpret))
+                               precision=precision, barrier=backend.barrier())
     widths = [p["H1"], p["H2"], p["H1"], p["H2"], p["A"], p["C1"], p["C2"]]  # h1 .. da3, g1, dz2
 
     def rows_call(obs, actor, head):
@@ -189,7 +190,7 @@ def make_actor_step(dims: Dims, *, lr: float, max_action: float, precision, inte
             out_specs=[pl.BlockSpec((ROWS,), lambda i: (i,)), *(row_block(w) for w in widths)],
             out_shape=[jax.ShapeDtypeStruct((p["B"],), jnp.float32),
                        *(jax.ShapeDtypeStruct((p["B"], w), jnp.float32) for w in widths)],
-            **common.backend_params(interpret),
+            **backend.params(),
         )(*inputs)
 
     def step(state: PaddedActor, head: dict, obs):
@@ -223,7 +224,7 @@ def actor_block(config, draw, actor_params, critic_params, num_steps):
         lr=config.actor_lr,
         max_action=make_actor(config, action_size).max_action,
         precision=matmul_precision(config.matmul_precision),
-        interpret=jax.default_backend() != "gpu",
+        backend=common.Backend.of(config),
     )
     head = jax.tree.map(lambda x: x[0], pad_critic(dims, critic_params))  # fixed for the block
 

@@ -65,22 +65,33 @@ def dense(params, module: str, i: int):
     return params["params"][module][f"TorchDense_{i}"]
 
 
-def backend_params(interpret: bool) -> dict:
-    """`pallas_call` keywords: Pallas' interpreter (CPU) or Triton's compiler (GPU)."""
-    if interpret:
-        return {"interpret": True}
-    from jax.experimental.pallas import triton as plt
+class Backend(NamedTuple):
+    """Where the kernels run: Pallas' interpreter (a CPU), or Triton with these options."""
 
-    return {"compiler_params": plt.CompilerParams(num_warps=4, num_stages=1)}
+    interpret: bool
+    num_warps: int = 4  # per program (Config.kernel_warps)
+    num_stages: int = 2  # software-pipelined loads in the tiles' loops (Config.kernel_stages)
 
+    @classmethod
+    def of(cls, config) -> Backend:
+        return cls(jax.default_backend() != "gpu", config.kernel_warps, config.kernel_stages)
 
-def barrier(interpret: bool):
-    """A barrier between a program's threads (stores, then loads of other threads' stores)."""
-    if interpret:
-        return lambda: None
-    from jax.experimental.pallas import triton as plt
+    def params(self) -> dict:
+        """`pallas_call` keywords."""
+        if self.interpret:
+            return {"interpret": True}
+        from jax.experimental.pallas import triton as plt
 
-    return plt.debug_barrier
+        return {"compiler_params": plt.CompilerParams(num_warps=self.num_warps,
+                                                      num_stages=self.num_stages)}
+
+    def barrier(self):
+        """A barrier between a program's threads (stores, then loads of other threads')."""
+        if self.interpret:
+            return lambda: None
+        from jax.experimental.pallas import triton as plt
+
+        return plt.debug_barrier
 
 
 def dots(precision):
@@ -181,14 +192,14 @@ def _layer_kernel(*refs, adam: AdamConst, precision, tau):
         update(jnp.sum(dy_, axis=0, keepdims=True), b_in, b_out)
 
 
-def make_layer_update(adam: AdamConst, precision, interpret: bool, tau: float | None = None):
+def make_layer_update(adam: AdamConst, precision, backend: Backend, tau: float | None = None):
     """`update(x, dy, bc, w_state, b_state) -> (w_state, b_state)`: one layer's Adam step.
 
     x [B, n_in], dy [B, n_out]; w_state = (W, mu, nu[, target]) [n_in, n_out] each; b_state the
     same for the bias, [1, n_out]; with `tau`, the targets' Polyak update too.
     """
     kernel = functools.partial(_layer_kernel, adam=adam, precision=precision, tau=tau)
-    params = backend_params(interpret)
+    params = backend.params()
 
     def update(x, dy, bc, w_state, b_state):
         w = w_state[0]

@@ -189,14 +189,14 @@ def _rows_kernel(
     common.for_chunks(n_c1, back_1)
 
 
-def make_critic_step(dims: Dims, config, *, max_action: float, precision, interpret: bool):
+def make_critic_step(dims: Dims, config, *, max_action: float, precision,
+                     backend: common.Backend):
     """`step(PaddedCritic, padded actor params, batch, noise) -> (PaddedCritic, loss)`:
     `td3.update_critic_with_noise` for one learner's target actions."""
     p = dims.padded
     adam = common.AdamConst(config.critic_lr)
-    layer_update = common.make_layer_update(adam, precision, interpret, tau=config.tau)
-    backend = common.backend_params(interpret)
-    barrier = common.barrier(interpret)
+    layer_update = common.make_layer_update(adam, precision, backend, tau=config.tau)
+    barrier = backend.barrier()
     n_rows = p["B"] // ROWS
     twin = config.twin_critic
 
@@ -223,7 +223,7 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision, interp
             out_shape=[jax.ShapeDtypeStruct((p["B"],), jnp.float32),
                        jax.ShapeDtypeStruct((p["B"], p["H1"]), jnp.float32),
                        jax.ShapeDtypeStruct((p["B"], p["C1"]), jnp.float32)],
-            **backend,
+            **backend.params(),
         )(next_obs, noise, reward, done, *weights)
         return y
 
@@ -240,7 +240,7 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision, interp
             out_specs=[row_block(), *(row_block(w) for w in widths)],
             out_shape=[jax.ShapeDtypeStruct((p["B"],), jnp.float32),
                        *(jax.ShapeDtypeStruct((p["B"], w), jnp.float32) for w in widths)],
-            **backend,
+            **backend.params(),
         )(x, y, *weights)
 
     def update_heads(x, dy, bc, state: PaddedCritic, w: str, b: str, x_per_head: bool):
@@ -292,7 +292,7 @@ def critic_block(config, draw, critic, actor_params, num_steps):
         config,
         max_action=make_actor(config, action_size).max_action,
         precision=matmul_precision(config.matmul_precision),
-        interpret=jax.default_backend() != "gpu",
+        backend=common.Backend.of(config),
     )
     actor = pad_actor(dims, actor_params)  # fixed for the block
 
