@@ -47,7 +47,8 @@ def capture_triton_ir(config: Config, obs: int, action: int) -> list[tuple[str, 
     critic_params = critic.init(jax.random.key(1), jnp.zeros((1, obs)), jnp.zeros((1, action)))
     td3 = make_td3(config, actor, critic)
     kwargs = dict(max_action=1.0, precision=matmul_precision(config.matmul_precision),
-                  backend=Backend(False, config.kernel_warps, config.kernel_stages))
+                  backend=Backend(False, config.kernel_warps, config.kernel_stages,
+                                  config.kernel_rows))
     a_step = actor_step.make_actor_step(dims, lr=config.actor_lr, **kwargs)
     c_step = critic_step.make_critic_step(dims, config, **kwargs)
     head = jax.tree.map(lambda x: x[0], critic_step.pad_critic(dims, critic_params))
@@ -129,7 +130,8 @@ def main(argv=None):
         rows.append({"kernel": name, **compile_kernel(ir, args.cc, config.kernel_warps,
                                                       config.kernel_stages)})
     print(f"offline compile: triton {triton.__version__} for sm_{args.cc}, "
-          f"kernel_warps={config.kernel_warps}, kernel_stages={config.kernel_stages} | "
+          f"kernel_warps={config.kernel_warps}, kernel_stages={config.kernel_stages}, "
+          f"kernel_rows={config.kernel_rows} | "
           f"jax {jax.__version__} | "
           f"obs {args.obs}, action {args.action}, actor {config.actor_hidden}, "
           f"critic {config.critic_hidden}, batch {config.batch_size}")

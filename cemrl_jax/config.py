@@ -109,6 +109,7 @@ class Config:
     # Triton's options for the pallas steps' kernels on a GPU (the same results whatever they are)
     kernel_warps: int = 4  # Triton warps per program of the pallas steps' kernels
     kernel_stages: int = 2  # Triton stages of pipelined loads in those kernels' tile loops
+    kernel_rows: int = 16  # batch rows of one program of their rows kernels (a power of 2)
     # --- TD3 ----------------------------------------------------------------------------------
     actor_lr: float = 1e-3  # Adam learning rate of the learners (a fresh Adam each generation)
     critic_lr: float = 1e-3  # Adam learning rate of the shared critic
@@ -376,6 +377,8 @@ def _check_values(c: Config) -> None:
     _require(c.kernel_warps in (1, 2, 4, 8, 16), f"kernel_warps={c.kernel_warps} must be one of "
              "1, 2, 4, 8, 16")
     _require(1 <= c.kernel_stages <= 4, f"kernel_stages={c.kernel_stages} must be in [1, 4]")
+    _require(c.kernel_rows in (16, 32, 64, 128, 256), f"kernel_rows={c.kernel_rows} must be one "
+             "of 16, 32, 64, 128, 256")
     _require(
         c.critic_step_impl == "xla" or not c.flat_optimizer,
         "critic_step_impl=pallas keeps the critic's Adam state per layer: flat_optimizer=false",

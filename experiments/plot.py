@@ -42,6 +42,7 @@ EXIT_USAGE, EXIT_IO = 2, 4
 SAME_RESULTS = (
     "loop_unroll", "flat_optimizer", "presample_draws", "max_generations", "warp_fuse_frames",
     "linesearch", "pg_loop", "warp_graph_mode", "kernel_warps", "kernel_stages",
+    "kernel_rows",
 )
 
 

@@ -60,10 +60,10 @@ def _head(dims, critic_params):
     return jax.tree.map(lambda x: x[0], critic_step.pad_critic(dims, critic_params))
 
 
-def _pallas_steps(config, actor_params, critic_params, obs):
+def _pallas_steps(config, actor_params, critic_params, obs, backend=BACKEND):
     dims = Dims.of(config, OBS, ACTION)
     step = actor_step.make_actor_step(
-        dims, lr=config.actor_lr, max_action=1.0, precision=EXACT, backend=BACKEND
+        dims, lr=config.actor_lr, max_action=1.0, precision=EXACT, backend=backend
     )
     head = _head(dims, critic_params)
     state, losses = actor_step.init_padded(dims, actor_params), []
@@ -73,14 +73,16 @@ def _pallas_steps(config, actor_params, critic_params, obs):
     return state, actor_step.unpad_actor(dims, state.params), jnp.stack(losses)
 
 
-def test_the_pallas_step_is_td3_update_actor():
+@pytest.mark.parametrize("rows", [16, 32])  # two programs of 16 rows, or one of the whole batch
+def test_the_pallas_step_is_td3_update_actor(rows):
     """Four steps from a fresh Adam: every parameter and loss within float32 rounding of XLA's,
     against steps that move the parameters by ~lr each."""
     actor, critic, actor_params, critic_params, obs = _setup(CONFIG)
     args = (actor_params, critic_params, obs)
     want, want_losses = compile_fast(
         lambda *a: _xla_steps(CONFIG, actor, critic, *a), *args)(*args)
-    _, got, got_losses = compile_fast(lambda *a: _pallas_steps(CONFIG, *a), *args)(*args)
+    backend = BACKEND._replace(rows=rows)
+    _, got, got_losses = compile_fast(lambda *a: _pallas_steps(CONFIG, *a, backend), *args)(*args)
     np.testing.assert_allclose(got_losses, want_losses, rtol=1e-5, atol=1e-6)
     for path, w in jax.tree_util.tree_leaves_with_path(want):
         g = got
@@ -275,6 +277,7 @@ def test_a_cem_td3_run_with_both_pallas_steps_follows_the_xla_run():
         ({"critic_step_impl": "pallas", "flat_optimizer": True}, "flat_optimizer=false"),
         ({"kernel_warps": 3}, "kernel_warps=3 must be one of"),
         ({"kernel_stages": 0}, "kernel_stages=0 must be in"),
+        ({"kernel_rows": 48}, "kernel_rows=48 must be one of"),
         ({"critic_step_impl": "pallas", "algo": "td3"}, "algo=td3 needs critic_step_impl=xla"),
         ({"actor_step_impl": "pallas", "actor_hidden": (16,)}, "two hidden layers"),
         ({"actor_step_impl": "pallas", "actor_activation": "relu"}, "actor_activation=tanh"),

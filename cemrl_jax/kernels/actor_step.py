@@ -3,10 +3,10 @@
 The maths of `td3.update_actor` for the paper's networks (a 2-hidden-layer tanh actor; critic
 head 1, 2 hidden leaky-ReLU layers): L_pi = -mean Q_1(s, pi(s)), then Adam.
 
-  rows kernel    grid: blocks of ROWS batch rows. The forward pass through the actor and critic
-                 head 1 and the backward pass to the actor's pre-activation gradients (da1, da2,
-                 da3), in one launch; dL/dq = -1/B does not depend on q, so dL/dz2 comes out of
-                 the critic's forward pass.
+  rows kernel    grid: blocks of `kernel_rows` batch rows. The forward pass through the actor
+                 and critic head 1 and the backward pass to the actor's pre-activation
+                 gradients (da1, da2, da3), in one launch; dL/dq = -1/B does not depend on q,
+                 so dL/dz2 comes out of the critic's forward pass.
   layer kernels  one per actor layer (`common.make_layer_update`): dW = X^T dY and Adam.
 
 In the rows kernels (this one and the critic's) every hidden-layer-wide array goes through
@@ -26,7 +26,7 @@ from jax import lax
 from jax.experimental import pallas as pl
 
 from cemrl_jax.kernels import common
-from cemrl_jax.kernels.common import ROWS, Dims, chunk, leaky, leaky_slope, pad_to
+from cemrl_jax.kernels.common import Dims, chunk, leaky, leaky_slope, pad_to
 
 
 class PaddedActor(NamedTuple):
@@ -69,13 +69,13 @@ def init_padded(dims: Dims, actor_params) -> PaddedActor:
 
 
 def actor_forward(dot, barrier, obs, w1, b1, w2, b2, w3, b3, h1_out, h2_out=None):
-    """pi(s) / max_action for this program's ROWS rows: u = tanh(a3) [ROWS, A]. h1 goes to
+    """pi(s) / max_action for this program's rows: u = tanh(a3) [rows, A]. h1 goes to
     `h1_out` (read back by the next layer), h2 to `h2_out` if given."""
-    n_obs, n_h1, n_h2 = w1.shape[0], w1.shape[1], w2.shape[1]
+    rows, (n_obs, n_h1), n_h2 = obs.shape[0], w1.shape, w2.shape[1]
 
     def layer_1(cols):
         z = common.k_sum(dot, lambda k: obs[:, k], lambda k: w1[k, cols], n_obs,
-                         jnp.zeros((ROWS, common.COLS)))
+                         jnp.zeros((rows, common.COLS)))
         h1_out[:, cols] = jnp.tanh(z + b1[:, cols])
 
     common.for_chunks(n_h1, layer_1)
@@ -84,19 +84,19 @@ def actor_forward(dot, barrier, obs, w1, b1, w2, b2, w3, b3, h1_out, h2_out=None
     def layer_2(j, a3):
         cols = chunk(j)
         z = common.k_sum(dot, lambda k: h1_out[:, k], lambda k: w2[k, cols], n_h1,
-                         jnp.zeros((ROWS, common.COLS)))
-        h2_j = jnp.tanh(z + b2[:, cols])  # [ROWS, COLS]
+                         jnp.zeros((rows, common.COLS)))
+        h2_j = jnp.tanh(z + b2[:, cols])  # [rows, COLS]
         if h2_out is not None:
             h2_out[:, cols] = h2_j
         return a3 + dot(h2_j, w3[cols, :])
 
-    a3 = lax.fori_loop(0, n_h2 // common.COLS, layer_2, jnp.zeros((ROWS, w3.shape[1])))
+    a3 = lax.fori_loop(0, n_h2 // common.COLS, layer_2, jnp.zeros((rows, w3.shape[1])))
     return jnp.tanh(a3 + b3[...])
 
 
 def _rows_kernel(
     obs, w1, b1, w2, b2, w3, b3, v1, c1, v2, c2, v3, c3,  # inputs
-    q_out, h1_out, h2_out, da1_out, da2_out, da3_out,  # outputs, blocks of ROWS rows
+    q_out, h1_out, h2_out, da1_out, da2_out, da3_out,  # outputs, blocks of rows
     g1_out, dz2_out,  # scratch: the critic's, read back by this program
     *, batch: int, max_action: float, precision, barrier,
 ):  # fmt: skip
@@ -104,11 +104,11 @@ def _rows_kernel(
     and every matmul runs over COLS x COLS tiles (`common.k_sum`): no operand wider than a tile
     lives in registers."""
     dot, dot_t = common.dots(precision)
-    n_obs, n_act = obs.shape[1], w3.shape[1]
+    (rows, n_obs), n_act = obs.shape, w3.shape[1]
     n_c1, n_c2 = v2.shape
-    zeros = jnp.zeros((ROWS, common.COLS))
+    zeros = jnp.zeros((rows, common.COLS))
     u = actor_forward(dot, barrier, obs, w1, b1, w2, b2, w3, b3, h1_out, h2_out)
-    action = max_action * u  # [ROWS, A]; 0 in padded action columns
+    action = max_action * u  # [rows, A]; 0 in padded action columns
     action_rows = pl.ds(n_obs, n_act)  # of the critic's first layer (obs rows: [0, n_obs))
 
     def critic_1(cols):  # critic head 1's first layer on (s, pi(s))
@@ -119,22 +119,22 @@ def _rows_kernel(
 
     common.for_chunks(n_c1, critic_1)
     barrier()
-    # dL/dq = -1/B on real rows, in column 0 of the [ROWS, 16] layout of v3 ([C2, 16]).
-    col0 = lax.broadcasted_iota(jnp.int32, (ROWS, v3.shape[1]), 1) == 0
-    dq = jnp.where(common.batch_mask(batch) & col0, -1.0 / batch, 0.0)
+    # dL/dq = -1/B on real rows, in column 0 of the [rows, 16] layout of v3 ([C2, 16]).
+    col0 = lax.broadcasted_iota(jnp.int32, (rows, v3.shape[1]), 1) == 0
+    dq = jnp.where(common.batch_mask(batch, rows) & col0, -1.0 / batch, 0.0)
 
     def critic_2(j, q):  # its second layer, with dL/dz2 (dL/dq does not depend on q)
         cols = chunk(j)
         z2 = common.k_sum(dot, lambda k: g1_out[:, k], lambda k: v2[k, cols], n_c1, zeros)
-        z2 = z2 + c2[:, cols]  # [ROWS, COLS]
+        z2 = z2 + c2[:, cols]  # [rows, COLS]
         dz2_out[:, cols] = dot_t(dq, v3[cols, :]) * leaky_slope(z2)
-        return q + dot(leaky(z2), v3[cols, :])  # [ROWS, 16], column 0
+        return q + dot(leaky(z2), v3[cols, :])  # [rows, 16], column 0
 
     q = lax.fori_loop(0, n_c2 // common.COLS, critic_2, jnp.zeros(dq.shape))
     q_out[...] = jnp.sum(jnp.where(col0, q + c3[...], 0.0), axis=1)
     barrier()
 
-    def critic_back(c, da3):  # dL/dz1 a chunk at a time, into dL/da [ROWS, A]
+    def critic_back(c, da3):  # dL/dz1 a chunk at a time, into dL/da [rows, A]
         cols = chunk(c)
         dg1 = common.k_sum(dot_t, lambda k: dz2_out[:, k], lambda k: v2[cols, k], n_c2, zeros)
         dz1 = dg1 * leaky_slope(g1_out[:, cols])
@@ -146,7 +146,7 @@ def _rows_kernel(
 
     def actor_back_2(cols):
         h2 = h2_out[:, cols]
-        da2_out[:, cols] = dot_t(da3, w3[cols, :]) * (1.0 - h2 * h2)  # [ROWS, COLS]
+        da2_out[:, cols] = dot_t(da3, w3[cols, :]) * (1.0 - h2 * h2)  # [rows, COLS]
 
     n_h1, n_h2 = w2.shape
     common.for_chunks(n_h2, actor_back_2)
@@ -174,10 +174,11 @@ def make_actor_step(dims: Dims, *, lr: float, max_action: float, precision,
     kernel = functools.partial(_rows_kernel, batch=dims.batch, max_action=max_action,
                                precision=precision, barrier=backend.barrier())
     widths = [p["H1"], p["H2"], p["H1"], p["H2"], p["A"], p["C1"], p["C2"]]  # h1 .. da3, g1, dz2
+    rows = backend.rows_for(dims)
 
     def rows_call(obs, actor, head):
         def row_block(width):
-            return pl.BlockSpec((ROWS, width), lambda i: (i, 0))
+            return pl.BlockSpec((rows, width), lambda i: (i, 0))
 
         def whole(x):
             return pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)
@@ -185,9 +186,9 @@ def make_actor_step(dims: Dims, *, lr: float, max_action: float, precision,
         inputs = [obs, *(actor[k] for k in ACTOR_KEYS), *(head[k] for k in HEAD_KEYS)]
         return pl.pallas_call(
             kernel,
-            grid=(p["B"] // ROWS,),
+            grid=(p["B"] // rows,),
             in_specs=[row_block(p["O"]), *(whole(x) for x in inputs[1:])],
-            out_specs=[pl.BlockSpec((ROWS,), lambda i: (i,)), *(row_block(w) for w in widths)],
+            out_specs=[pl.BlockSpec((rows,), lambda i: (i,)), *(row_block(w) for w in widths)],
             out_shape=[jax.ShapeDtypeStruct((p["B"],), jnp.float32),
                        *(jax.ShapeDtypeStruct((p["B"], w), jnp.float32) for w in widths)],
             **backend.params(),

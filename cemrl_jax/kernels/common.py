@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.experimental import pallas as pl
 
-ROWS = 16  # batch rows of one rows-kernel program
+MIN_ROWS = 16  # Triton's smallest dot: the least batch rows of a rows-kernel program
 COLS = 64  # columns of one chunk of a hidden layer, and the side of a layer-kernel tile
 LEAK = 0.01  # the critic's leaky-ReLU slope (networks.MLP)
 
@@ -46,7 +46,7 @@ class Dims(NamedTuple):
     def padded(self) -> dict[str, int]:
         o, a = pow2(self.obs), pow2(self.action)
         return {
-            "B": pow2(self.batch, ROWS),
+            "B": pow2(self.batch, MIN_ROWS),
             "O": o,
             "A": a,
             "X": pow2(o + a),  # the critic's input: obs rows [0, O), action rows [O, O + A)
@@ -71,10 +71,16 @@ class Backend(NamedTuple):
     interpret: bool
     num_warps: int = 4  # per program (Config.kernel_warps)
     num_stages: int = 2  # software-pipelined loads in the tiles' loops (Config.kernel_stages)
+    rows: int = 16  # batch rows of a rows-kernel program (Config.kernel_rows)
 
     @classmethod
     def of(cls, config) -> Backend:
-        return cls(jax.default_backend() != "gpu", config.kernel_warps, config.kernel_stages)
+        return cls(jax.default_backend() != "gpu", config.kernel_warps, config.kernel_stages,
+                   config.kernel_rows)
+
+    def rows_for(self, dims: Dims) -> int:
+        """The rows a program takes for `dims`' padded batch (all of it, if it is smaller)."""
+        return min(self.rows, dims.padded["B"])
 
     def params(self) -> dict:
         """`pallas_call` keywords."""
@@ -139,10 +145,10 @@ def for_chunks(n: int, body) -> None:
     lax.fori_loop(0, n // COLS, run, 0)
 
 
-def batch_mask(batch: int):
-    """[ROWS, 1]: whether this program's rows are real batch rows (not padding)."""
-    rows = pl.program_id(0) * ROWS + lax.broadcasted_iota(jnp.int32, (ROWS, 1), 0)
-    return rows < batch
+def batch_mask(batch: int, rows: int):
+    """[rows, 1]: whether this program's `rows` rows are real batch rows (not padding)."""
+    index = pl.program_id(0) * rows + lax.broadcasted_iota(jnp.int32, (rows, 1), 0)
+    return index < batch
 
 
 # --- Adam and the layer kernel -----------------------------------------------------------------

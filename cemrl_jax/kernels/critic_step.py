@@ -3,8 +3,8 @@
 The maths of `td3.update_critic_with_noise` for the paper's networks (a 2-hidden-layer tanh
 actor, 2 hidden leaky-ReLU layers a critic head), then Adam and the Polyak update:
 
-  target kernel  grid: blocks of ROWS rows. a' = pi_i(s') (+ the clipped noise, clipped to the
-                 action range, for TD3), every target head's Q'_j(s', a'), and
+  target kernel  grid: blocks of `kernel_rows` rows. a' = pi_i(s') (+ the clipped noise,
+                 clipped to the action range, for TD3), every target head's Q'_j(s', a'), and
                  y = r + discount (1 - done) min_j Q'_j.
   rows kernel    grid: heads x row blocks. q_j = Q_j(s, a), dL/dq_j = 2 (q_j - y) / B (a row's
                  own: forward, then backward, in one launch), and the pre-activation gradients
@@ -30,7 +30,7 @@ from jax.experimental import pallas as pl
 
 from cemrl_jax.kernels import common
 from cemrl_jax.kernels.actor_step import ACTOR_KEYS, HEAD_KEYS, actor_forward, pad_actor
-from cemrl_jax.kernels.common import ROWS, Dims, chunk, leaky, leaky_slope, pad_to
+from cemrl_jax.kernels.common import Dims, chunk, leaky, leaky_slope, pad_to
 
 OUT = 16  # the padded width of a head's output layer
 
@@ -102,11 +102,11 @@ def from_padded(dims: Dims, padded: PaddedCritic, like) -> Any:
 
 
 def _head_q(dot, barrier, s, action, v1, c1, v2, c2, v3, c3, g1_out, head: int):
-    """Q of head `head` of the stacked [num_critics, ...] refs for this program's rows, [ROWS];
+    """Q of head `head` of the stacked [num_critics, ...] refs for this program's rows, [rows];
     `s` is the obs ref, `g1_out` scratch for the head's first layer."""
-    n_obs, n_act = s.shape[1], action.shape[1]
+    (rows, n_obs), n_act = s.shape, action.shape[1]
     n_c1, n_c2 = v2.shape[1:]
-    zeros = jnp.zeros((ROWS, common.COLS))
+    zeros = jnp.zeros((rows, common.COLS))
 
     def layer_1(cols):
         z = common.k_sum(dot, lambda k: s[:, k], lambda k: v1[head, k, cols], n_obs,
@@ -122,14 +122,14 @@ def _head_q(dot, barrier, s, action, v1, c1, v2, c2, v3, c3, g1_out, head: int):
         z2 = common.k_sum(dot, lambda k: g1_out[:, k], lambda k: v2[head, k, cols], n_c1, zeros)
         return q + dot(leaky(z2 + c2[head, :, cols]), v3[head, cols, :])
 
-    col0 = lax.broadcasted_iota(jnp.int32, (ROWS, OUT), 1) == 0
+    col0 = lax.broadcasted_iota(jnp.int32, (rows, OUT), 1) == 0
     q = lax.fori_loop(0, n_c2 // common.COLS, layer_2, jnp.zeros(col0.shape))
     return jnp.sum(jnp.where(col0, q + c3[head], 0.0), axis=1)
 
 
 def _target_kernel(
     next_obs, noise, reward, done, w1, b1, w2, b2, w3, b3, v1, c1, v2, c2, v3, c3,  # inputs
-    y_out,  # output [ROWS]
+    y_out,  # output [rows]
     h1_out, g1_out,  # scratch
     *, num_critics: int, max_action: float, discount: float, twin: bool, precision, barrier,
 ):  # fmt: skip
@@ -146,13 +146,13 @@ def _target_kernel(
 
 def _rows_kernel(
     x, y, v1, c1, v2, c2, v3, c3,  # inputs: one head's layers
-    q_out, g1_out, g2_out, dz1_out, dz2_out, dq_out,  # outputs, blocks of ROWS rows
+    q_out, g1_out, g2_out, dz1_out, dz2_out, dq_out,  # outputs, blocks of rows
     *, batch: int, precision, barrier,
 ):  # fmt: skip
     """As the actor's rows kernel: hidden-layer-wide arrays through memory, tiled matmuls."""
     dot, dot_t = common.dots(precision)
-    n_x, (n_c1, n_c2) = x.shape[1], v2.shape
-    zeros = jnp.zeros((ROWS, common.COLS))
+    (rows, n_x), (n_c1, n_c2) = x.shape, v2.shape
+    zeros = jnp.zeros((rows, common.COLS))
 
     def layer_1(cols):
         z = common.k_sum(dot, lambda k: x[:, k], lambda k: v1[k, cols], n_x, zeros)
@@ -160,20 +160,20 @@ def _rows_kernel(
 
     common.for_chunks(n_c1, layer_1)
     barrier()
-    col0 = lax.broadcasted_iota(jnp.int32, (ROWS, OUT), 1) == 0
+    col0 = lax.broadcasted_iota(jnp.int32, (rows, OUT), 1) == 0
 
     def layer_2(j, q):
         cols = chunk(j)
         z2 = common.k_sum(dot, lambda k: g1_out[:, k], lambda k: v2[k, cols], n_c1, zeros)
-        g2 = leaky(z2 + c2[:, cols])  # [ROWS, COLS]
+        g2 = leaky(z2 + c2[:, cols])  # [rows, COLS]
         g2_out[:, cols] = g2
         return q + dot(g2, v3[cols, :])
 
     q = lax.fori_loop(0, n_c2 // common.COLS, layer_2, jnp.zeros(col0.shape))
-    q = jnp.sum(jnp.where(col0, q + c3[...], 0.0), axis=1)  # [ROWS]
+    q = jnp.sum(jnp.where(col0, q + c3[...], 0.0), axis=1)  # [rows]
     q_out[...] = q
-    dq = jnp.where(common.batch_mask(batch) & col0, 2.0 * (q - y[...])[:, None] / batch, 0.0)
-    dq_out[...] = dq  # [ROWS, 16], column 0
+    dq = jnp.where(common.batch_mask(batch, rows) & col0, 2.0 * (q - y[...])[:, None] / batch, 0.0)
+    dq_out[...] = dq  # [rows, 16], column 0
     barrier()
 
     def back_2(cols):
@@ -197,13 +197,14 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
     adam = common.AdamConst(config.critic_lr)
     layer_update = common.make_layer_update(adam, precision, backend, tau=config.tau)
     barrier = backend.barrier()
-    n_rows = p["B"] // ROWS
+    rows = backend.rows_for(dims)
+    n_rows = p["B"] // rows
     twin = config.twin_critic
 
     def row_block(width=None):
         if width is None:
-            return pl.BlockSpec((ROWS,), lambda i: (i,))
-        return pl.BlockSpec((ROWS, width), lambda i: (i, 0))
+            return pl.BlockSpec((rows,), lambda i: (i,))
+        return pl.BlockSpec((rows, width), lambda i: (i, 0))
 
     def whole(x):
         return pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)
