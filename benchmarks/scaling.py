@@ -79,7 +79,7 @@ def main(argv=None):
         base = None
         for d in counts:
             if population:
-                distributed.check_population_devices(d, config.pop_size, available)
+                distributed.check_population_devices(d, config, available)
                 seconds = population_seconds(config, d, args.warm)
             else:
                 distributed.check_devices(d, args.seeds, available)

@@ -257,17 +257,24 @@ def population_mesh(num_devices: int | None = None, devices=None) -> Mesh:
     return Mesh(np.array(devices[:num_devices]), (POP,), axis_types=(AxisType.Auto,))
 
 
-def check_population_devices(num_devices: int, pop_size: int, available: int | None = None):
-    """ValueError (one line) unless `pop_size` individuals divide evenly over `num_devices`."""
+def check_population_devices(num_devices: int, config, available: int | None = None):
+    """ValueError (one line) unless `config`'s population divides evenly over `num_devices`,
+    and its gradient steps can be split over them (XLA's, not the pallas kernels)."""
     try:
         check_devices(num_devices, num_devices, available)
     except ValueError as e:
         raise ValueError(f"pop_{e}") from None  # "pop_devices=8 but JAX sees 4 devices (cpu)"
-    if pop_size % num_devices:
+    if config.pop_size % num_devices:
         raise ValueError(
-            f"pop_size={pop_size} does not divide evenly over pop_devices={num_devices}: every "
-            "device plays the same number of individuals"
+            f"pop_size={config.pop_size} does not divide evenly over pop_devices={num_devices}: "
+            "every device plays the same number of individuals"
         )
+    for name in ("actor_step_impl", "critic_step_impl"):
+        if num_devices > 1 and getattr(config, name) != "xla":
+            raise ValueError(
+                f"{name}={getattr(config, name)} runs on one device; a population over "
+                f"pop_devices={num_devices} needs {name}=xla (seeds over devices can use it)"
+            )
 
 
 def _under_population_mesh() -> bool:
@@ -310,7 +317,7 @@ def make_train_over_population(config, mesh: Mesh, trainer=None):
     from cemrl_jax import core
     from cemrl_jax.train import make_train
 
-    check_population_devices(mesh.size, config.pop_size, len(jax.devices()))
+    check_population_devices(mesh.size, config, len(jax.devices()))
     train = make_train(config) if trainer is None else core.make_train(config, trainer)
     jitted = jax.jit(jax.vmap(train))
 
@@ -323,5 +330,5 @@ def make_train_over_population(config, mesh: Mesh, trainer=None):
 
 def train_population_sharded(config, keys: jax.Array, pop_devices: int) -> tuple[Any, Any]:
     """`jax.vmap(make_train(config))(keys)` with each population over `pop_devices` devices."""
-    check_population_devices(pop_devices, config.pop_size)
+    check_population_devices(pop_devices, config)
     return make_train_over_population(config, population_mesh(pop_devices))(keys)

@@ -124,7 +124,7 @@ class Runner:
         # The seeds' devices (ValueError before compiling if the count breaks the rule).
         self.pop_mesh = None  # the population's mesh (pop_devices > 1), else None
         if options.pop_devices > 1:
-            distributed.check_population_devices(options.pop_devices, config.pop_size)
+            distributed.check_population_devices(options.pop_devices, config)
             self.pop_mesh = distributed.population_mesh(options.pop_devices)
             self.num_devices, note = 1, None
         else:

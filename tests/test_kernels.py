@@ -291,3 +291,16 @@ def test_a_cem_td3_run_with_both_pallas_steps_follows_the_xla_run():
 def test_what_the_kernels_cannot_run_fails_at_config(overrides, message):
     with pytest.raises(ValueError, match=message):
         Config(env="toy", **overrides)
+
+
+def test_a_population_over_devices_refuses_the_kernels():
+    """A population split over devices goes through XLA's partitioner, which cannot split a
+    Pallas kernel: refused before anything compiles (seeds over devices are per-device
+    programs and keep them)."""
+    from cemrl_jax import distributed
+
+    pallas = Config(env="toy", critic_step_impl="pallas")
+    with pytest.raises(ValueError, match="critic_step_impl=pallas runs on one device"):
+        distributed.check_population_devices(2, pallas, available=2)
+    distributed.check_population_devices(1, pallas, available=2)
+    distributed.check_population_devices(2, Config(env="toy"), available=2)
