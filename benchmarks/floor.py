@@ -184,9 +184,9 @@ def main(argv=None):
     rows = measure(args.envs.split(","), args.backend, config, args.parts.split(","),
                    tuple(map(int, args.seeds.split(","))))
     print(header())
-    print(f"loop_unroll={args.loop_unroll}")
+    print(f"loop_unroll={args.loop_unroll}" + "".join(f" {pair}" for pair in args.set))
     print(table(rows, COLUMNS))
-    write_json(args.json, {"rows": rows, "loop_unroll": args.loop_unroll})
+    write_json(args.json, {"rows": rows, "loop_unroll": args.loop_unroll, "set": args.set})
     return rows
 
 
