@@ -85,12 +85,10 @@ def test_the_pallas_step_is_td3_update_actor(rows):
     _, got, got_losses = compile_fast(lambda *a: _pallas_steps(CONFIG, *a, backend), *args)(*args)
     np.testing.assert_allclose(got_losses, want_losses, rtol=1e-5, atol=1e-6)
     for path, w in jax.tree_util.tree_leaves_with_path(want):
-        g = got
-        for key in path:
-            g = g[key.key]
+        name = jax.tree_util.keystr(path)
         moved = np.abs(np.asarray(w) - np.asarray(_leaf(actor_params, path))).max()
-        assert moved > 0.5 * 4 * CONFIG.actor_lr, jax.tree_util.keystr(path)  # Adam moved it
-        np.testing.assert_allclose(g, w, atol=1e-3 * moved, err_msg=jax.tree_util.keystr(path))
+        assert moved > 0.5 * 4 * CONFIG.actor_lr, name  # Adam moved it by ~lr a step
+        np.testing.assert_allclose(_leaf(got, path), w, atol=1e-3 * moved, err_msg=name)
 
 
 def _leaf(tree, path):
@@ -112,7 +110,6 @@ def test_padding_stays_zero_and_adam_counts_the_steps():
             outside = np.ones(w.shape, bool)
             outside[: real[i], : real[i + 1]] = False
             assert not w[outside].any() and not b[0, real[i + 1] :].any()
-            assert np.abs(w[: real[i], : real[i + 1]]).min() >= 0  # and the rest is there
     assert np.abs(state.nu["w2"][: real[1], : real[2]]).max() > 0
 
 
@@ -227,7 +224,7 @@ def test_the_pallas_critic_step_is_td3_update_critic(algo):
         return state, jnp.stack(losses)
 
     def pallas(state):
-        padded, actor_padded, losses = critic_step.to_padded(dims, state), None, []
+        padded, losses = critic_step.to_padded(dims, state), []
         actor_padded = actor_step.pad_actor(dims, actor_params)
         for batch, noise in zip(batches, noises, strict=True):
             padded, loss = step(padded, actor_padded, batch, noise)
