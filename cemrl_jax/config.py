@@ -35,6 +35,7 @@ VAR_SCALES = ("reference", "paper")
 ACTIVATIONS = ("tanh", "relu")
 MATMUL_PRECISIONS = ("default", "float32")  # see Config.matmul_precision
 STEP_IMPLS = ("xla", "pallas")  # see Config.actor_step_impl, Config.critic_step_impl
+STEP_IMPL_FIELDS = ("actor_step_impl", "critic_step_impl")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -170,6 +171,11 @@ class Config:
         from cemrl_jax import algos  # the registry imports its algorithms on first use
 
         return algos.get(self.algo)
+
+    @property
+    def kernel_steps(self) -> tuple[str, ...]:
+        """The STEP_IMPL_FIELDS set to pallas: the steps that run hand-written kernels."""
+        return tuple(name for name in STEP_IMPL_FIELDS if getattr(self, name) == "pallas")
 
     @property
     def twin_critic(self) -> bool:
@@ -362,7 +368,7 @@ def _check_values(c: Config) -> None:
         c.matmul_precision in MATMUL_PRECISIONS,
         f"matmul_precision={c.matmul_precision!r} must be one of {MATMUL_PRECISIONS}",
     )
-    for name in ("actor_step_impl", "critic_step_impl"):
+    for name in STEP_IMPL_FIELDS:
         impl = getattr(c, name)
         _require(impl in STEP_IMPLS, f"{name}={impl!r} must be one of {STEP_IMPLS}")
         if impl == "pallas":

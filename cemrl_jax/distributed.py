@@ -269,12 +269,12 @@ def check_population_devices(num_devices: int, config, available: int | None = N
             f"pop_size={config.pop_size} does not divide evenly over pop_devices={num_devices}: "
             "every device plays the same number of individuals"
         )
-    for name in ("actor_step_impl", "critic_step_impl"):
-        if num_devices > 1 and getattr(config, name) != "xla":
-            raise ValueError(
-                f"{name}={getattr(config, name)} runs on one device; a population over "
-                f"pop_devices={num_devices} needs {name}=xla (seeds over devices can use it)"
-            )
+    if num_devices > 1 and config.kernel_steps:
+        name = config.kernel_steps[0]
+        raise ValueError(
+            f"{name}=pallas runs on one device; a population over pop_devices={num_devices} "
+            f"needs {name}=xla (seeds over devices can use it)"
+        )
 
 
 def _under_population_mesh() -> bool:

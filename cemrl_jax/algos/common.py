@@ -23,12 +23,12 @@ Params = Any
 def check_step_impls(config: Config) -> None:
     """These baselines step their learners inside TD3's iterations (a persistent actor Adam
     interleaved with critic steps), which the `pallas` steps (CEM-RL's blocks) do not cover."""
-    for name in ("actor_step_impl", "critic_step_impl"):
-        if getattr(config, name) != "xla":
-            raise ValueError(
-                f"{name}={getattr(config, name)!r} covers CEM-RL's gradient blocks (cem_td3, "
-                f"cem_ddpg); algo={config.algo} needs {name}=xla"
-            )
+    if config.kernel_steps:
+        name = config.kernel_steps[0]
+        raise ValueError(
+            f"{name}='pallas' covers CEM-RL's gradient blocks (cem_td3, cem_ddpg); "
+            f"algo={config.algo} needs {name}=xla"
+        )
 
 
 def td3_iterations(

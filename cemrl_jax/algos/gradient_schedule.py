@@ -48,6 +48,20 @@ def block_draws(config: Config, key, buffer, max_steps: int, noise_fn=None):
     return lambda i: (replay.take(buffer, indices[i]), None if noise is None else noise[i])
 
 
+def run_block(config: Config, draw, num_steps, init, step, finish=lambda state: state):
+    """`num_steps` steps of a gradient block: state <- step(state, batch, noise) on draw(i)'s;
+    (finish(state), the mean loss)."""
+
+    def body(i, carry):
+        state, loss_sum = carry
+        batch, noise = draw(i)
+        state, loss = step(state, batch, noise)
+        return state, loss_sum + loss
+
+    state, loss_sum = fori_loop(num_steps, body, (init, jnp.zeros(())), config.loop_unroll)
+    return finish(state), loss_sum / jnp.maximum(num_steps, 1)
+
+
 def critic_block(
     td3: TD3, config: Config, key, critic: CriticState, buffer, actor_params, num_steps, max_steps
 ) -> tuple[CriticState, jax.Array]:
@@ -59,16 +73,11 @@ def critic_block(
     if config.critic_step_impl == "pallas":
         from cemrl_jax.kernels import critic_step
 
-        return critic_step.critic_block(config, draw, critic, actor_params, num_steps)
-
-    def body(i, carry):
-        critic, loss_sum = carry
-        batch, noise = draw(i)
-        critic, loss = td3.update_critic_with_noise(noise, critic, actor_params, batch)
-        return critic, loss_sum + loss
-
-    critic, loss_sum = fori_loop(num_steps, body, (critic, jnp.zeros(())), config.loop_unroll)
-    return critic, loss_sum / jnp.maximum(num_steps, 1)
+        steps = critic_step.critic_block_steps(config, critic, actor_params)
+    else:
+        steps = (critic, lambda c, batch, noise: td3.update_critic_with_noise(
+            noise, c, actor_params, batch))
+    return run_block(config, draw, num_steps, *steps)
 
 
 def actor_block(
@@ -79,17 +88,12 @@ def actor_block(
     if config.actor_step_impl == "pallas":
         from cemrl_jax.kernels import actor_step
 
-        return actor_step.actor_block(config, draw, actor_params, critic_params, num_steps)
-
-    def body(i, carry):
-        actor, loss_sum = carry
-        batch, _ = draw(i)
-        actor, loss = td3.update_actor(actor, critic_params, batch)
-        return actor, loss_sum + loss
-
-    init = (td3.init_actor(actor_params), jnp.zeros(()))
-    actor, loss_sum = fori_loop(num_steps, body, init, config.loop_unroll)
-    return actor.params, loss_sum / jnp.maximum(num_steps, 1)
+        steps = actor_step.actor_block_steps(config, actor_params, critic_params)
+    else:
+        steps = (td3.init_actor(actor_params),
+                 lambda actor, batch, _: td3.update_actor(actor, critic_params, batch),
+                 lambda actor: actor.params)
+    return run_block(config, draw, num_steps, *steps)
 
 
 def gradient_phase(

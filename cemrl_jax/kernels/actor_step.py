@@ -211,37 +211,17 @@ def make_actor_step(dims: Dims, *, lr: float, max_action: float, precision,
     return step
 
 
-def actor_block(config, draw, actor_params, critic_params, num_steps):
-    """`gradient_schedule.actor_block` through the kernels: `num_steps` actor steps from a fresh
-    Adam against the fixed `critic_params`; `draw(i) -> (batch, _)` gives step i's minibatch."""
-    from cemrl_jax.core import fori_loop
+def actor_block_steps(config, actor_params, critic_params):
+    """(init, step, finish) of an actor block through the kernels, for
+    `gradient_schedule.run_block`: a fresh Adam, steps against the fixed `critic_params`, and
+    Flax actor params at the end."""
     from cemrl_jax.kernels.critic_step import pad_critic
-    from cemrl_jax.networks import make_actor, matmul_precision
 
-    obs_size, action_size = param_sizes(actor_params)
-    dims = Dims.of(config, obs_size, action_size)
-    step = make_actor_step(
-        dims,
-        lr=config.actor_lr,
-        max_action=make_actor(config, action_size).max_action,
-        precision=matmul_precision(config.matmul_precision),
-        backend=common.Backend.of(config),
-    )
+    dims, kwargs = common.block_setup(config, actor_params)
+    step = make_actor_step(dims, lr=config.actor_lr, **kwargs)
     head = jax.tree.map(lambda x: x[0], pad_critic(dims, critic_params))  # fixed for the block
-
-    def body(i, carry):
-        state, loss_sum = carry
-        batch, _ = draw(i)
-        state, loss = step(state, head, batch.obs)
-        return state, loss_sum + loss
-
-    init = (init_padded(dims, actor_params), jnp.zeros(()))
-    state, loss_sum = fori_loop(num_steps, body, init, config.loop_unroll)
-    return unpad_actor(dims, state.params), loss_sum / jnp.maximum(num_steps, 1)
-
-
-def param_sizes(actor_params) -> tuple[int, int]:
-    """(obs size, action size) of Flax actor params."""
-    obs_size = common.dense(actor_params, "MLP_0", 0)["kernel"].shape[-2]
-    action_size = common.dense(actor_params, "MLP_0", 2)["kernel"].shape[-1]
-    return obs_size, action_size
+    return (
+        init_padded(dims, actor_params),
+        lambda state, batch, _: step(state, head, batch.obs),
+        lambda state: unpad_actor(dims, state.params),
+    )

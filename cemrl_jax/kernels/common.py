@@ -65,6 +65,20 @@ def dense(params, module: str, i: int):
     return params["params"][module][f"TorchDense_{i}"]
 
 
+def block_setup(config, actor_params) -> tuple[Dims, dict]:
+    """A gradient block's Dims (sizes read off the Flax actor params) and the keywords every
+    step builder takes: max_action, precision, backend."""
+    from cemrl_jax.networks import make_actor, matmul_precision
+
+    obs_size = dense(actor_params, "MLP_0", 0)["kernel"].shape[-2]
+    action_size = dense(actor_params, "MLP_0", 2)["kernel"].shape[-1]
+    return Dims.of(config, obs_size, action_size), {
+        "max_action": make_actor(config, action_size).max_action,
+        "precision": matmul_precision(config.matmul_precision),
+        "backend": Backend.of(config),
+    }
+
+
 class Backend(NamedTuple):
     """Where the kernels run: Pallas' interpreter (a CPU), or Triton with these options."""
 

@@ -279,30 +279,15 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
     return step
 
 
-def critic_block(config, draw, critic, actor_params, num_steps):
-    """`gradient_schedule.critic_block` through the kernels: `num_steps` critic steps, target
-    actions from `actor_params`; `draw(i) -> (batch, noise)`. Returns (CriticState, mean loss)."""
-    from cemrl_jax.core import fori_loop
-    from cemrl_jax.kernels.actor_step import param_sizes
-    from cemrl_jax.networks import make_actor, matmul_precision
-
-    obs_size, action_size = param_sizes(actor_params)
-    dims = Dims.of(config, obs_size, action_size)
-    step = make_critic_step(
-        dims,
-        config,
-        max_action=make_actor(config, action_size).max_action,
-        precision=matmul_precision(config.matmul_precision),
-        backend=common.Backend.of(config),
-    )
+def critic_block_steps(config, critic, actor_params):
+    """(init, step, finish) of a critic block through the kernels, for
+    `gradient_schedule.run_block`: from td3.CriticState `critic`, target actions from
+    `actor_params`, back to a CriticState at the end."""
+    dims, kwargs = common.block_setup(config, actor_params)
+    step = make_critic_step(dims, config, **kwargs)
     actor = pad_actor(dims, actor_params)  # fixed for the block
-
-    def body(i, carry):
-        state, loss_sum = carry
-        batch, noise = draw(i)
-        state, loss = step(state, actor, batch, noise)
-        return state, loss_sum + loss
-
-    init = (to_padded(dims, critic), jnp.zeros(()))
-    state, loss_sum = fori_loop(num_steps, body, init, config.loop_unroll)
-    return from_padded(dims, state, critic), loss_sum / jnp.maximum(num_steps, 1)
+    return (
+        to_padded(dims, critic),
+        lambda state, batch, noise: step(state, actor, batch, noise),
+        lambda state: from_padded(dims, state, critic),
+    )
