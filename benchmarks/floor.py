@@ -66,9 +66,10 @@ def random_buffer(key, config: Config, obs_size: int, action_size: int) -> repla
     return replay.ReplayState(data=data, insert_pos=jnp.int32(0), size=jnp.int32(n))
 
 
-def learner_step_seconds(config: Config, obs_size: int, action_size: int, steps: int = 2000,
-                         num_seeds: int = 1):
-    """Seconds per critic step and per vmapped actor step (num_learners actors), as in train.py.
+def learner_programs(config: Config, obs_size: int, action_size: int, steps: int = 2000,
+                     num_seeds: int = 1) -> dict[str, tuple]:
+    """{"critic": (fn, args), "actor": (fn, args)}: jitted blocks of `steps` critic steps and of
+    `steps` steps of the vmapped learners' actor updates, as train.py runs them, and their inputs.
 
     With `num_seeds` > 1 every piece is vmapped over seeds as `jax.vmap(train)` runs it: that many
     critics (each on its own buffer) per step, and num_seeds * num_learners actors.
@@ -100,12 +101,25 @@ def learner_step_seconds(config: Config, obs_size: int, action_size: int, steps:
             lambda k, p: gradient_schedule.actor_block(td3, config, k, p, c, b, n, steps)[0]
         )(keys, a)
 
-    critic_fn = jax.jit(jax.vmap(critic_seed, in_axes=(0, 0, 0, None)))
-    actor_fn = jax.jit(jax.vmap(actor_seed, in_axes=(0, 0, 0, None)))
+    return {
+        "critic": (jax.jit(jax.vmap(critic_seed, in_axes=(0, 0, 0, None))),
+                   (critic, buffers, actor_params, num_steps)),
+        "actor": (jax.jit(jax.vmap(actor_seed, in_axes=(0, 0, 0, None))),
+                  (learners, critic.params, buffers, num_steps)),
+    }
+
+
+def learner_step_seconds(config: Config, obs_size: int, action_size: int, steps: int = 2000,
+                         num_seeds: int = 1):
+    """Seconds per critic step and per vmapped actor step (num_learners actors), as in train.py,
+    and per iteration of an empty loop (`learner_programs`)."""
+    programs = learner_programs(config, obs_size, action_size, steps, num_seeds)
+    critic_fn, critic_args = programs["critic"]
+    actor_fn, actor_args = programs["actor"]
     empty_fn = jax.jit(lambda x, n: jax.lax.fori_loop(0, n, lambda i, x: x + 1.0, x))
-    critic_s = median_time(critic_fn, critic, buffers, actor_params, num_steps, repeats=3) / steps
-    actor_s = median_time(actor_fn, learners, critic.params, buffers, num_steps, repeats=3) / steps
-    empty_s = median_time(empty_fn, jnp.zeros(()), num_steps, repeats=3) / steps
+    critic_s = median_time(critic_fn, *critic_args, repeats=3) / steps
+    actor_s = median_time(actor_fn, *actor_args, repeats=3) / steps
+    empty_s = median_time(empty_fn, jnp.zeros(()), jnp.int32(steps), repeats=3) / steps
     return critic_s, actor_s, empty_s
 
 

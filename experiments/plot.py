@@ -35,6 +35,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from cemrl_jax.config import Config
+
 RUN_FILES = ("config.yaml", "metrics.csv")
 EXIT_USAGE, EXIT_IO = 2, 4
 # Config keys that never change what is computed (beyond float rounding): not a reason to split.
@@ -44,6 +46,9 @@ SAME_RESULTS = (
     "linesearch", "pg_loop", "warp_graph_mode", "kernel_warps", "kernel_stages",
     "kernel_rows",
 )
+# A key that a run's config.yaml lacks (the run is older than the key) holds its default, which
+# is how the code behaved before the key existed: such a run joins the runs that name the default.
+DEFAULTS = Config().to_dict()
 
 
 @dataclasses.dataclass
@@ -106,7 +111,7 @@ def load_groups(runs: list[Path], y: str) -> list[Group]:
     """The seeds of `runs`, grouped by their config apart from the seed."""
     groups: dict[tuple, Group] = {}
     for run in runs:
-        config = yaml.safe_load((run / "config.yaml").read_text())["config"]
+        config = {**DEFAULTS, **yaml.safe_load((run / "config.yaml").read_text())["config"]}
         metrics = read_metrics(run / "metrics.csv")
         if y not in metrics or "seed" not in metrics:
             continue

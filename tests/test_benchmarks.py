@@ -445,3 +445,32 @@ def test_run_profile_recovers_the_costs_a_run_was_made_of(tmp_path):
         writer.writerows(rows[:6])  # three calls, the first one left out of the fit
     with pytest.raises(SystemExit, match="2 calls to fit in the log: too few to fit 3 costs"):
         main([str(tmp_path)])
+
+
+def test_kernel_trace_counts_only_the_device_streams_kernels():
+    """A trace shaped like a card's: two steps of three kernels on a stream, XLA's summary line
+    and host events beside them; only the stream's kernels count, per name and per step."""
+    from benchmarks.kernel_trace import device_kernels, summarize
+
+    meta = [
+        {"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/host:CPU"}},
+        {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/device:GPU:0"}},
+        {"ph": "M", "pid": 2, "tid": 7, "name": "thread_name", "args": {"name": "Stream #7"}},
+        {"ph": "M", "pid": 2, "tid": 9, "name": "thread_name", "args": {"name": "XLA Ops"}},
+    ]
+    kernels = []
+    for t0 in (100.0, 200.0):  # a step: dot 10 us, adam 4 us twice, 30 us apart
+        kernels += [{"ph": "X", "pid": 2, "tid": 7, "ts": t0, "dur": 10.0, "name": "dot"},
+                    {"ph": "X", "pid": 2, "tid": 7, "ts": t0 + 20, "dur": 4.0, "name": "adam"},
+                    {"ph": "X", "pid": 2, "tid": 7, "ts": t0 + 30, "dur": 4.0, "name": "adam"}]
+    noise = [{"ph": "X", "pid": 2, "tid": 9, "ts": 100.0, "dur": 134.0, "name": "dot"},
+             {"ph": "X", "pid": 1, "tid": 3, "ts": 0.0, "dur": 500.0, "name": "python"}]
+    found = device_kernels({"traceEvents": meta + kernels + noise})
+    assert found == kernels
+    rows, total = summarize(found, steps=2)
+    assert rows == [
+        {"kernel": "dot", "launches/step": 1.0, "us/step": 10.0, "us/launch": 10.0},
+        {"kernel": "adam", "launches/step": 2.0, "us/step": 8.0, "us/launch": 4.0},
+    ]
+    # busy: 18 us a step; wall: first start (100) to last end (234), over 2 steps
+    assert total == {"launches/step": 3.0, "busy_us/step": 18.0, "wall_us/step": 67.0}

@@ -278,11 +278,13 @@ def test_plot_groups_runs_by_their_config_and_says_where_it_cuts(tmp_path, capsy
 
 
 def test_plot_labels_name_what_changes_results_not_how_it_was_computed(tmp_path, capsys):
-    """A run from before `linesearch` existed and one with another solver loop are one curve
-    (the same numbers); the curve with importance mixing is labelled by that alone."""
+    """A run from before `linesearch` (or `actor_step_impl`) existed and one with another solver
+    loop are one curve (the same numbers); the curve with importance mixing is labelled by that
+    alone."""
     from experiments import plot
 
-    _fake_run(tmp_path / "old", 2000, 0, 2000, drop=("linesearch", "warp_graph_mode"))
+    old_keys = ("linesearch", "warp_graph_mode", "actor_step_impl")
+    _fake_run(tmp_path / "old", 2000, 0, 2000, drop=old_keys)
     _fake_run(tmp_path / "new", 2000, 1, 2000, linesearch="early_exit", pg_loop="scan")
     _fake_run(tmp_path / "im", 2000, 0, 2000, importance_mixing=True, linesearch="scan")
     plot.main([str(tmp_path), "--out", str(tmp_path / "plots")])
