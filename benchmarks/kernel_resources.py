@@ -51,7 +51,7 @@ def capture_triton_ir(config: Config, obs: int, action: int) -> list[tuple[str, 
                                   config.kernel_rows))
     a_step = actor_step.make_actor_step(dims, lr=config.actor_lr, **kwargs)
     c_step = critic_step.make_critic_step(dims, config, **kwargs)
-    head = jax.tree.map(lambda x: x[0], critic_step.pad_critic(dims, critic_params))
+    head = actor_step.critic_head(dims, critic_params)
     b = config.batch_size
     batch = Transition(jnp.zeros((b, obs)), jnp.zeros((b, action)), jnp.zeros(b),
                        jnp.zeros((b, obs)), jnp.zeros(b))

@@ -104,13 +104,14 @@ class Config:
     # The steps of CEM-RL's actor and critic blocks: xla (JAX's autodiff and optax's Adam) |
     # pallas (the same maths as a few hand-written kernels, cemrl_jax/kernels/: float32 rounding
     # apart; the paper's networks only: 2 hidden layers each, a tanh actor, no layer norm; the
-    # critic's with flat_optimizer=false; on a CPU they run in Pallas' interpreter)
+    # critic's with flat_optimizer=false; on a CPU they run in Pallas' interpreter; not yet
+    # timed on a card, benchmarks/RESULTS.md 2026-12-25 (d))
     actor_step_impl: str = "xla"
     critic_step_impl: str = "xla"  # the same choice for the critic blocks' steps
     # Triton's options for the pallas steps' kernels on a GPU (the same results whatever they are)
     kernel_warps: int = 4  # Triton warps per program of the pallas steps' kernels
     kernel_stages: int = 2  # Triton stages of pipelined loads in those kernels' tile loops
-    kernel_rows: int = 16  # batch rows of one program of their rows kernels (a power of 2)
+    kernel_rows: int = 16  # batch rows of one program's output tile (a power of 2)
     # --- TD3 ----------------------------------------------------------------------------------
     actor_lr: float = 1e-3  # Adam learning rate of the learners (a fresh Adam each generation)
     critic_lr: float = 1e-3  # Adam learning rate of the shared critic

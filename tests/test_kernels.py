@@ -57,7 +57,7 @@ def _xla_steps(config, actor, critic, actor_params, critic_params, obs):
 
 
 def _head(dims, critic_params):
-    return jax.tree.map(lambda x: x[0], critic_step.pad_critic(dims, critic_params))
+    return actor_step.critic_head(dims, critic_params)
 
 
 def _pallas_steps(config, actor_params, critic_params, obs, backend=BACKEND):
@@ -153,7 +153,9 @@ def _triton_calls(fn, *args) -> int:
 
 
 def test_the_actor_step_lowers_to_triton():
-    """The ant-sized step of 5 vmapped learners lowers for a CUDA card: 4 Triton calls."""
+    """The ant-sized step of 5 vmapped learners lowers for a CUDA card: 11 Triton calls (3
+    forward, the policy's output with the critic's input, 4 backward, 3 layer updates), the
+    learners an axis of each one's grid."""
     dims, _, learners, critic_params = _ant_sized()
     head = _head(dims, critic_params)
     step = actor_step.make_actor_step(dims, lr=1e-3, max_action=1.0, precision=None,
@@ -163,7 +165,7 @@ def test_the_actor_step_lowers_to_triton():
         state, loss = step(actor_step.init_padded(dims, params), head, obs)
         return state.params, loss
 
-    assert _triton_calls(jax.vmap(one), learners, jnp.zeros((5, 100, 27))) == 4
+    assert _triton_calls(jax.vmap(one), learners, jnp.zeros((5, 100, 27))) == 11
 
 
 @pytest.mark.parametrize("precision, tf32", [("default", True), ("float32", False)])
@@ -176,8 +178,11 @@ def test_every_kernel_and_its_matmul_precision_reach_triton(precision, tf32):
 
     kernels = capture_triton_ir(Config(env="toy", matmul_precision=precision), 27, 8)
     names = [name for name, _ in kernels]
-    assert names == ["actor rows_kernel", *["actor layer_kernel"] * 3, "critic target_kernel",
-                     "critic rows_kernel", *["critic layer_kernel"] * 3], names
+    forward = ["forward_kernel", "forward_kernel", "policy_input_kernel", "forward_kernel"]
+    assert names == [*(f"actor {k}" for k in forward), *["actor backward_kernel"] * 4,
+                     *["actor layer_kernel"] * 3, *(f"critic {k}" for k in forward),
+                     *["critic forward_kernel"] * 2, "critic q_kernel", "critic backward_kernel",
+                     *["critic layer_kernel"] * 3], names
     for name, ir in kernels:
         dots = re.findall(r"tt\.dot [^\n]*", ir)
         assert dots, name

@@ -1,12 +1,20 @@
-"""What the hand-written learner steps share: padded sizes, Adam, and the layer kernel.
+"""What the hand-written learner steps share: padded sizes, the layer kernels, Adam.
 
 Triton's tiles have power-of-two sides, so every axis is padded once per gradient block (never
 per step). Zero padding stays zero: its gradients are zero, so Adam never moves it.
 
-The layer kernel is the second half of every step: for one weight matrix W [n_in, n_out] and its
-bias, the gradient dW = X^T dY over the whole batch (X: the layer's inputs, dY: the gradients of
-its pre-activations, both written by a step's rows kernel), the bias gradient sum(dY), Adam on
-both and, for a critic, the Polyak update of their targets. Its grid tiles W, COLS x COLS.
+A step is a chain of layer kernels, each spread over the card: its grid tiles the layer's output
+(`kernel_rows` batch rows x COLS columns a program), and each program sums its tile over the
+layer's inputs, COLS at a time. One launch a layer pass, with the activation, its derivative or a
+loss term fused in:
+
+  forward   out = epilogue(X W + b)      (tanh, leaky ReLU, the action's scale and noise, ...)
+  backward  dX = dact(dY W^T, h)         (h: the layer input's activation, for its derivative)
+  update    dW = X^T dY, the bias gradient sum(dY), Adam on both and, for a critic, the Polyak
+            update of their targets; its grid tiles W, COLS x COLS.
+
+(A first version took a block of batch rows through every layer in one program: a chain of
+150-320 dependent tiles on a few SMs, 3-5x slower than XLA's steps on an H200.)
 """
 
 from __future__ import annotations
@@ -19,7 +27,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.experimental import pallas as pl
 
-MIN_ROWS = 16  # Triton's smallest dot: the least batch rows of a rows-kernel program
+MIN_ROWS = 16  # Triton's smallest dot: the least batch rows of a program's tile
 COLS = 64  # columns of one chunk of a hidden layer, and the side of a layer-kernel tile
 LEAK = 0.01  # the critic's leaky-ReLU slope (networks.MLP)
 
@@ -44,7 +52,10 @@ class Dims(NamedTuple):
 
     @property
     def padded(self) -> dict[str, int]:
-        o, a = pow2(self.obs), pow2(self.action)
+        # obs padded to at least the action's width: the action's rows of the critic's first
+        # layer start at O, a multiple of A (a backward kernel's tiles of W's rows)
+        a = pow2(self.action)
+        o = max(pow2(self.obs), a)
         return {
             "B": pow2(self.batch, MIN_ROWS),
             "O": o,
@@ -85,16 +96,16 @@ class Backend(NamedTuple):
     interpret: bool
     num_warps: int = 4  # per program (Config.kernel_warps)
     num_stages: int = 2  # software-pipelined loads in the tiles' loops (Config.kernel_stages)
-    rows: int = 16  # batch rows of a rows-kernel program (Config.kernel_rows)
+    rows: int = 16  # batch rows of a program's output tile (Config.kernel_rows)
 
     @classmethod
     def of(cls, config) -> Backend:
         return cls(jax.default_backend() != "gpu", config.kernel_warps, config.kernel_stages,
                    config.kernel_rows)
 
-    def rows_for(self, dims: Dims) -> int:
-        """The rows a program takes for `dims`' padded batch (all of it, if it is smaller)."""
-        return min(self.rows, dims.padded["B"])
+    def rows_for_batch(self, batch: int) -> int:
+        """The rows a program takes of a padded batch (all of it, if it is smaller)."""
+        return min(self.rows, batch)
 
     def params(self) -> dict:
         """`pallas_call` keywords."""
@@ -104,14 +115,6 @@ class Backend(NamedTuple):
 
         return {"compiler_params": plt.CompilerParams(num_warps=self.num_warps,
                                                       num_stages=self.num_stages)}
-
-    def barrier(self):
-        """A barrier between a program's threads (stores, then loads of other threads')."""
-        if self.interpret:
-            return lambda: None
-        from jax.experimental.pallas import triton as plt
-
-        return plt.debug_barrier
 
 
 def dots(precision):
@@ -142,7 +145,7 @@ def k_sum(dot, a, b, k: int, init):
     """sum over chunks ks of `k` (COLS wide, or all of k if narrower) of dot(a(ks), b(ks)).
 
     `a`, `b` load a chunk's tiles from refs, so no operand wider than COLS lives in registers
-    (Triton keeps a dot's operands there whole): the rows kernels' matmuls all go this way.
+    (Triton keeps a dot's operands there whole): every kernel's matmuls go this way.
     """
     size = min(COLS, k)
     return lax.fori_loop(0, k // size, lambda i, acc: acc + dot(a(chunk(i, size)),
@@ -163,6 +166,144 @@ def batch_mask(batch: int, rows: int):
     """[rows, 1]: whether this program's `rows` rows are real batch rows (not padding)."""
     index = pl.program_id(0) * rows + lax.broadcasted_iota(jnp.int32, (rows, 1), 0)
     return index < batch
+
+
+# --- the forward and backward layer kernels ---------------------------------------------------
+
+
+def row_spec(rows: int, width: int | None = None) -> pl.BlockSpec:
+    """Row block i of a [B] or [B, width] array (grid (i, ...))."""
+    if width is None:
+        return pl.BlockSpec((rows,), lambda i, *_: (i,))
+    return pl.BlockSpec((rows, width), lambda i, *_: (i, 0))
+
+
+def whole_spec(x) -> pl.BlockSpec:
+    """All of `x` in every program."""
+    return pl.BlockSpec(x.shape, lambda *_: (0,) * x.ndim)
+
+
+def _forward_kernel(x, w, b, *refs, epilogue, n_tiles: int, n_cols: int, precision):
+    """A tile of epilogue(X W + b): refs = `n_tiles` [rows, cols] inputs, `n_cols` [1, cols]
+    inputs, then the outputs."""
+    dot, _ = dots(precision)
+    tiles, col_rows = refs[:n_tiles], refs[n_tiles : n_tiles + n_cols]
+    outs = refs[n_tiles + n_cols :]
+    rows, cols = outs[0].shape
+    z = k_sum(dot, lambda k: x[:, k], lambda k: w[k, :], x.shape[1], jnp.zeros((rows, cols)))
+    results = epilogue(z + b[...], *(t[...] for t in tiles), *(c[...] for c in col_rows))
+    for out, value in zip(outs, results if isinstance(results, tuple) else (results,),
+                          strict=True):
+        out[...] = value
+
+
+def forward(x, w, b, epilogue, *, backend: Backend, precision, tiles=(), col_rows=(),
+            n_out: int = 1):
+    """epilogue(x @ w + b, *tiles, *col_rows) -> `n_out` arrays [B, N]: one launch, a program a
+    [rows, cols] tile of the output (cols = min(COLS, N)).
+
+    x [B, K], w [K, N], b [1, N]; `tiles` are [B, N] arrays and `col_rows` [1, N] arrays, each
+    given to the epilogue as the program's tile (e.g. target noise, a column of the next
+    layer). The epilogue may call `batch_mask` (the grid's axis 0 is the row blocks).
+    """
+    (n_rows, k), n = x.shape, w.shape[1]
+    rows, cols = backend.rows_for_batch(n_rows), min(COLS, n)
+    tile, col_row = (pl.BlockSpec((rows, cols), lambda i, j: (i, j)),
+                     pl.BlockSpec((1, cols), lambda i, j: (0, j)))
+    kernel = functools.partial(_forward_kernel, epilogue=epilogue, n_tiles=len(tiles),
+                               n_cols=len(col_rows), precision=precision)
+    outs = pl.pallas_call(
+        kernel,
+        grid=(n_rows // rows, n // cols),
+        in_specs=[pl.BlockSpec((rows, k), lambda i, j: (i, 0)),
+                  pl.BlockSpec((k, cols), lambda i, j: (0, j)), col_row,
+                  *[tile] * len(tiles), *[col_row] * len(col_rows)],
+        out_specs=[tile] * n_out,
+        out_shape=[jax.ShapeDtypeStruct((n_rows, n), jnp.float32)] * n_out,
+        **backend.params(),
+    )(x, w, b, *tiles, *col_rows)
+    return outs[0] if n_out == 1 else tuple(outs)
+
+
+def _backward_kernel(dy, w, h, dx, *, dact, first_row: int, precision):
+    """A tile of dact(dY W[rows]^T, h): W's rows [first_row + j cols, ... + cols)."""
+    _, dot_t = dots(precision)
+    rows, cols = dx.shape
+    w_rows = pl.ds(pl.multiple_of(first_row + pl.program_id(1) * cols, cols), cols)
+    acc = k_sum(dot_t, lambda k: dy[:, k], lambda k: w[w_rows, k], dy.shape[1],
+                jnp.zeros((rows, cols)))
+    dx[...] = dact(acc, h[...])
+
+
+def backward(dy, w, h, dact, *, backend: Backend, precision, first_row: int = 0):
+    """dact(dy @ w[first_row : first_row + M].T, h) [B, M], M = h's width: the gradient of a
+    layer's input (its rows of W) through the input's activation. One launch, a program a tile.
+
+    dy [B, N], w [K, N], h [B, M]."""
+    n_rows, m = h.shape
+    rows, cols = backend.rows_for_batch(n_rows), min(COLS, m)
+    assert first_row % cols == 0, (first_row, cols)
+    tile = pl.BlockSpec((rows, cols), lambda i, j: (i, j))
+    kernel = functools.partial(_backward_kernel, dact=dact, first_row=first_row,
+                               precision=precision)
+    return pl.pallas_call(
+        kernel,
+        grid=(n_rows // rows, m // cols),
+        in_specs=[row_spec(rows, dy.shape[1]), whole_spec(w), tile],
+        out_specs=tile,
+        out_shape=jax.ShapeDtypeStruct((n_rows, m), jnp.float32),
+        **backend.params(),
+    )(dy, w, h)
+
+
+def _policy_input_kernel(obs, h2, w3, b3, v1, c1, *refs, act, n_tiles: int, precision):
+    """A tile of g1 = leaky([s, act(u)] V1 + c1) with u = tanh(h2 W3 + b3), the policy's output
+    for the program's rows (every column program computes it; the first one stores it)."""
+    dot, _ = dots(precision)
+    tiles, (g1_out, u_out) = refs[:n_tiles], refs[n_tiles:]
+    (rows, n_obs), n_act = obs.shape, u_out.shape[1]
+    u = jnp.tanh(k_sum(dot, lambda k: h2[:, k], lambda k: w3[k, :], h2.shape[1],
+                       jnp.zeros((rows, n_act))) + b3[...])
+    action = act(u, *(t[...] for t in tiles))
+    z = k_sum(dot, lambda k: obs[:, k], lambda k: v1[k, :], n_obs,
+              dot(action, v1[pl.ds(n_obs, n_act), :]))
+    g1_out[...] = leaky(z + c1[...])
+
+    @pl.when(pl.program_id(1) == 0)
+    def _store_u():
+        u_out[...] = u
+
+
+def policy_input(obs, h2, w3, b3, v1, c1, act, *, backend: Backend, precision, tiles=()):
+    """(g1, u): the policy's output layer u = tanh(h2 W3 + b3) [B, A] and, in the same launch,
+    the critic's first layer on (s, act(u, *tiles)), g1 = leaky(x V1 + c1) [B, C1].
+
+    obs [B, O], h2 [B, H2], w3 [H2, A], b3 [1, A], v1 [X, C1] (obs rows [0, O), action rows
+    [O, O + A)), c1 [1, C1]; `tiles` [B, A] (the target noise) go to `act` as row blocks."""
+    (n_rows, n_obs), n_act, n_c1 = obs.shape, w3.shape[1], v1.shape[1]
+    rows, cols = backend.rows_for_batch(n_rows), min(COLS, n_c1)
+    kernel = functools.partial(_policy_input_kernel, act=act, n_tiles=len(tiles),
+                               precision=precision)
+    return tuple(pl.pallas_call(
+        kernel,
+        grid=(n_rows // rows, n_c1 // cols),
+        in_specs=[row_spec(rows, n_obs), row_spec(rows, h2.shape[1]), whole_spec(w3),
+                  whole_spec(b3), pl.BlockSpec((v1.shape[0], cols), lambda i, j: (0, j)),
+                  pl.BlockSpec((1, cols), lambda i, j: (0, j)),
+                  *[row_spec(rows, n_act)] * len(tiles)],
+        out_specs=[pl.BlockSpec((rows, cols), lambda i, j: (i, j)), row_spec(rows, n_act)],
+        out_shape=[jax.ShapeDtypeStruct((n_rows, n_c1), jnp.float32),
+                   jax.ShapeDtypeStruct((n_rows, n_act), jnp.float32)],
+        **backend.params(),
+    )(obs, h2, w3, b3, v1, c1, *tiles))
+
+
+def tanh_grad(acc, h):  # d tanh(z) / dz = 1 - tanh(z)^2
+    return acc * (1.0 - h * h)
+
+
+def leaky_grad(acc, h):
+    return acc * leaky_slope(h)
 
 
 # --- Adam and the layer kernel -----------------------------------------------------------------

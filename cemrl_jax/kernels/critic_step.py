@@ -1,16 +1,21 @@
-"""CEM-RL's critic step as five kernels: `Config.critic_step_impl="pallas"`.
+"""CEM-RL's critic step as layer kernels: `Config.critic_step_impl="pallas"`.
 
 The maths of `td3.update_critic_with_noise` for the paper's networks (a 2-hidden-layer tanh
-actor, 2 hidden leaky-ReLU layers a critic head), then Adam and the Polyak update:
+actor, 2 hidden leaky-ReLU layers a critic head), then Adam and the Polyak update. Every launch
+is spread over the card (`common.forward` / `backward` / `make_layer_update`); the heads of a
+layer go in one launch (`jax.vmap` adds a grid axis):
 
-  target kernel  grid: blocks of `kernel_rows` rows. a' = pi_i(s') (+ the clipped noise,
-                 clipped to the action range, for TD3), every target head's Q'_j(s', a'), and
-                 y = r + discount (1 - done) min_j Q'_j.
-  rows kernel    grid: heads x row blocks. q_j = Q_j(s, a), dL/dq_j = 2 (q_j - y) / B (a row's
-                 own: forward, then backward, in one launch), and the pre-activation gradients
-                 of the head's layers.
-  layer kernels  one per critic layer, every head in one launch (`common.make_layer_update`
-                 with the Polyak step): dW = X^T dY, Adam, target <- tau W + (1 - tau) target.
+  target    a' = pi(s') through the actor's three layers (+ the clipped noise, clipped to the
+            action range, for TD3), its last layer in the launch of every target head's first
+            layer on (s', a') (`common.policy_input`), then their second layers;
+  forward   every head's g1 = leaky(x V1 + c1), g2 = leaky(g1 V2 + c2), then in one launch
+            y = r + discount (1 - done) min_j Q'_j, q_j, dL/dq_j = 2 (q_j - y) / B and
+            dL/dz2 = dL/dq v3^T * leaky'(g2) (`_q_kernel`);
+  backward  dz1 = dz2 V2^T * leaky'(g1);
+  update    one per critic layer, every head in one launch (`common.make_layer_update` with the
+            Polyak step): dW = X^T dY, Adam, target <- tau W + (1 - tau) target.
+
+11 kernel launches (XLA's step: 34).
 
 The padded critic keeps every head's layers with a leading [num_critics] axis: v1 [X, C1]
 (obs rows [0, O), action rows [O, O + A) of the padded sizes), c1 [1, C1], v2 [C1, C2],
@@ -29,8 +34,8 @@ from jax import lax
 from jax.experimental import pallas as pl
 
 from cemrl_jax.kernels import common
-from cemrl_jax.kernels.actor_step import ACTOR_KEYS, HEAD_KEYS, actor_forward, pad_actor
-from cemrl_jax.kernels.common import Dims, chunk, leaky, leaky_slope, pad_to
+from cemrl_jax.kernels.actor_step import pad_actor
+from cemrl_jax.kernels.common import Dims, leaky, leaky_slope, pad_to
 
 OUT = 16  # the padded width of a head's output layer
 
@@ -101,92 +106,35 @@ def from_padded(dims: Dims, padded: PaddedCritic, like) -> Any:
     )
 
 
-def _head_q(dot, barrier, s, action, v1, c1, v2, c2, v3, c3, g1_out, head: int):
-    """Q of head `head` of the stacked [num_critics, ...] refs for this program's rows, [rows];
-    `s` is the obs ref, `g1_out` scratch for the head's first layer."""
-    (rows, n_obs), n_act = s.shape, action.shape[1]
-    n_c1, n_c2 = v2.shape[1:]
-    zeros = jnp.zeros((rows, common.COLS))
-
-    def layer_1(cols):
-        z = common.k_sum(dot, lambda k: s[:, k], lambda k: v1[head, k, cols], n_obs,
-                         dot(action, v1[head, pl.ds(n_obs, n_act), cols]))
-        g1_out[:, cols] = leaky(z + c1[head, :, cols])
-
-    barrier()  # every thread is done with the previous head's g1
-    common.for_chunks(n_c1, layer_1)
-    barrier()
-
-    def layer_2(j, q):
-        cols = chunk(j)
-        z2 = common.k_sum(dot, lambda k: g1_out[:, k], lambda k: v2[head, k, cols], n_c1, zeros)
-        return q + dot(leaky(z2 + c2[head, :, cols]), v3[head, cols, :])
-
+def _output_q(dot, g2, v3, c3, rows: int, width: int):
+    """q [rows] of a head's output layer: g2(k), v3(k) load its last hidden layer's columns k
+    and v3's rows k, c3 [1, 16]."""
     col0 = lax.broadcasted_iota(jnp.int32, (rows, OUT), 1) == 0
-    q = lax.fori_loop(0, n_c2 // common.COLS, layer_2, jnp.zeros(col0.shape))
-    return jnp.sum(jnp.where(col0, q + c3[head], 0.0), axis=1)
+    q = common.k_sum(dot, g2, v3, width, jnp.zeros((rows, OUT)))
+    return jnp.sum(jnp.where(col0, q + c3, 0.0), axis=1)
 
 
-def _target_kernel(
-    next_obs, noise, reward, done, w1, b1, w2, b2, w3, b3, v1, c1, v2, c2, v3, c3,  # inputs
-    y_out,  # output [rows]
-    h1_out, g1_out,  # scratch
-    *, num_critics: int, max_action: float, discount: float, twin: bool, precision, barrier,
-):  # fmt: skip
-    dot, _ = common.dots(precision)
-    u = actor_forward(dot, barrier, next_obs, w1, b1, w2, b2, w3, b3, h1_out)
-    action = max_action * u
-    if twin:
-        action = jnp.clip(action + noise[...], -max_action, max_action)
-    qs = [_head_q(dot, barrier, next_obs, action, v1, c1, v2, c2, v3, c3, g1_out, head=j)
-          for j in range(num_critics)]
-    next_q = functools.reduce(jnp.minimum, qs)
-    y_out[...] = reward[...] + discount * (1.0 - done[...]) * next_q
-
-
-def _rows_kernel(
-    x, y, v1, c1, v2, c2, v3, c3,  # inputs: one head's layers
-    q_out, g1_out, g2_out, dz1_out, dz2_out, dq_out,  # outputs, blocks of rows
-    *, batch: int, precision, barrier,
-):  # fmt: skip
-    """As the actor's rows kernel: hidden-layer-wide arrays through memory, tiled matmuls."""
+def _q_kernel(g2_next, v3_next, c3_next, reward, done, g2, v3, c3, y_out, q_out, dq_out, dz2_out,
+              *, discount: float, batch: int, precision):
+    """One head, a block of rows: y = r + discount (1 - done) min_j Q'_j (g2_next: every target
+    head's [heads, rows, C2]), q, dL/dq = 2 (q - y) / B (column 0 of [rows, 16]) and
+    dL/dz2 = dL/dq v3^T * leaky'(g2)."""
     dot, dot_t = common.dots(precision)
-    (rows, n_x), (n_c1, n_c2) = x.shape, v2.shape
-    zeros = jnp.zeros((rows, common.COLS))
-
-    def layer_1(cols):
-        z = common.k_sum(dot, lambda k: x[:, k], lambda k: v1[k, cols], n_x, zeros)
-        g1_out[:, cols] = leaky(z + c1[:, cols])
-
-    common.for_chunks(n_c1, layer_1)
-    barrier()
-    col0 = lax.broadcasted_iota(jnp.int32, (rows, OUT), 1) == 0
-
-    def layer_2(j, q):
-        cols = chunk(j)
-        z2 = common.k_sum(dot, lambda k: g1_out[:, k], lambda k: v2[k, cols], n_c1, zeros)
-        g2 = leaky(z2 + c2[:, cols])  # [rows, COLS]
-        g2_out[:, cols] = g2
-        return q + dot(g2, v3[cols, :])
-
-    q = lax.fori_loop(0, n_c2 // common.COLS, layer_2, jnp.zeros(col0.shape))
-    q = jnp.sum(jnp.where(col0, q + c3[...], 0.0), axis=1)  # [rows]
+    heads, rows, width = g2_next.shape
+    next_q = [_output_q(dot, lambda k, j=j: g2_next[j, :, k], lambda k, j=j: v3_next[j, k, :],
+                        c3_next[j], rows, width) for j in range(heads)]
+    y = reward[...] + discount * (1.0 - done[...]) * functools.reduce(jnp.minimum, next_q)
+    y_out[...] = y
+    q = _output_q(dot, lambda k: g2[:, k], lambda k: v3[k, :], c3[...], rows, width)
     q_out[...] = q
-    dq = jnp.where(common.batch_mask(batch, rows) & col0, 2.0 * (q - y[...])[:, None] / batch, 0.0)
-    dq_out[...] = dq  # [rows, 16], column 0
-    barrier()
+    col0 = lax.broadcasted_iota(jnp.int32, (rows, OUT), 1) == 0
+    dq = jnp.where(common.batch_mask(batch, rows) & col0, 2.0 * (q - y)[:, None] / batch, 0.0)
+    dq_out[...] = dq
 
-    def back_2(cols):
-        dz2_out[:, cols] = dot_t(dq, v3[cols, :]) * leaky_slope(g2_out[:, cols])
+    def back(cols):
+        dz2_out[:, cols] = dot_t(dq, v3[cols, :]) * leaky_slope(g2[:, cols])
 
-    common.for_chunks(n_c2, back_2)
-    barrier()
-
-    def back_1(cols):
-        dg1 = common.k_sum(dot_t, lambda k: dz2_out[:, k], lambda k: v2[cols, k], n_c2, zeros)
-        dz1_out[:, cols] = dg1 * leaky_slope(g1_out[:, cols])
-
-    common.for_chunks(n_c1, back_1)
+    common.for_chunks(width, back)
 
 
 def make_critic_step(dims: Dims, config, *, max_action: float, precision,
@@ -196,53 +144,33 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
     p = dims.padded
     adam = common.AdamConst(config.critic_lr)
     layer_update = common.make_layer_update(adam, precision, backend, tau=config.tau)
-    barrier = backend.barrier()
-    rows = backend.rows_for(dims)
+    layer = functools.partial(common.forward, backend=backend, precision=precision)
+    heads = jax.vmap(layer, in_axes=(None, 0, 0, None))  # one input, every head's layer
+    per_head = jax.vmap(layer, in_axes=(0, 0, 0, None))  # each head's input
+    rows = backend.rows_for_batch(p["B"])
     n_rows = p["B"] // rows
     twin = config.twin_critic
 
-    def row_block(width=None):
-        if width is None:
-            return pl.BlockSpec((rows,), lambda i: (i,))
-        return pl.BlockSpec((rows, width), lambda i: (i, 0))
+    def target_action(u, noise):  # u = tanh(...) of the target actor's output layer
+        action = max_action * u
+        return jnp.clip(action + noise, -max_action, max_action) if twin else action
 
-    def whole(x):
-        return pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)
-
-    def target_call(next_obs, noise, reward, done, actor, target):
-        weights = [*(actor[k] for k in ACTOR_KEYS), *(target[k] for k in HEAD_KEYS)]
-        kernel = functools.partial(
-            _target_kernel, num_critics=target["v1"].shape[0], max_action=max_action,
-            discount=config.discount, twin=twin, precision=precision, barrier=barrier,
-        )
-        y, _, _ = pl.pallas_call(
+    def q_call(g2_next, target, reward, done, g2, v3, c3):  # one head; vmapped below
+        kernel = functools.partial(_q_kernel, discount=config.discount, batch=dims.batch,
+                                   precision=precision)
+        row, row_c2 = common.row_spec(rows), common.row_spec(rows, p["C2"])
+        return pl.pallas_call(
             kernel,
             grid=(n_rows,),
-            in_specs=[row_block(p["O"]), row_block(p["A"]), row_block(), row_block(),
-                      *(whole(w) for w in weights)],
-            out_specs=[row_block(), row_block(p["H1"]), row_block(p["C1"])],
-            out_shape=[jax.ShapeDtypeStruct((p["B"],), jnp.float32),
-                       jax.ShapeDtypeStruct((p["B"], p["H1"]), jnp.float32),
-                       jax.ShapeDtypeStruct((p["B"], p["C1"]), jnp.float32)],
+            in_specs=[pl.BlockSpec((g2_next.shape[0], rows, p["C2"]), lambda i: (0, i, 0)),
+                      common.whole_spec(target["v3"]), common.whole_spec(target["c3"]),
+                      row, row, row_c2, common.whole_spec(v3), common.whole_spec(c3)],
+            out_specs=[row, row, common.row_spec(rows, OUT), row_c2],
+            out_shape=[jax.ShapeDtypeStruct((p["B"],), jnp.float32)] * 2
+            + [jax.ShapeDtypeStruct((p["B"], OUT), jnp.float32),
+               jax.ShapeDtypeStruct((p["B"], p["C2"]), jnp.float32)],
             **backend.params(),
-        )(next_obs, noise, reward, done, *weights)
-        return y
-
-    rows_kernel = functools.partial(_rows_kernel, batch=dims.batch, precision=precision,
-                                    barrier=barrier)
-    widths = [p["C1"], p["C2"], p["C1"], p["C2"], OUT]  # g1, g2, dz1, dz2, dq
-
-    def rows_call(x, y, head):  # one head; vmapped over heads below
-        weights = [head[k] for k in HEAD_KEYS]
-        return pl.pallas_call(
-            rows_kernel,
-            grid=(n_rows,),
-            in_specs=[row_block(p["X"]), row_block(), *(whole(w) for w in weights)],
-            out_specs=[row_block(), *(row_block(w) for w in widths)],
-            out_shape=[jax.ShapeDtypeStruct((p["B"],), jnp.float32),
-                       *(jax.ShapeDtypeStruct((p["B"], w), jnp.float32) for w in widths)],
-            **backend.params(),
-        )(x, y, *weights)
+        )(g2_next, target["v3"], target["c3"], reward, done, g2, v3, c3)
 
     def update_heads(x, dy, bc, state: PaddedCritic, w: str, b: str, x_per_head: bool):
         def one(x, dy, w_state, b_state):
@@ -260,17 +188,33 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
         x = pad_to(jnp.concatenate([obs, action], axis=1), (p["B"], p["X"]))
         noise = jnp.zeros_like(action) if noise is None else pad_to(noise, (p["B"], p["A"]))
         reward, done = pad_to(batch.reward, (p["B"],)), pad_to(batch.done, (p["B"],))
-        y = target_call(next_obs, noise, reward, done, actor, state.target)  # [B]
-        q, g1, g2, dz1, dz2, dq = jax.vmap(rows_call, in_axes=(None, None, 0))(x, y, state.params)
+        target, online = state.target, state.params
+        # y: the target actor's action on s', every target head on (s', a')
+        h1 = layer(next_obs, actor["w1"], actor["b1"], jnp.tanh)
+        h2 = layer(h1, actor["w2"], actor["b2"], jnp.tanh)
+        g1_next, _ = jax.vmap(  # every target head's first layer on (s', a'), a' in the launch
+            lambda v1, c1: common.policy_input(next_obs, h2, actor["w3"], actor["b3"], v1, c1,
+                                               target_action, backend=backend,
+                                               precision=precision, tiles=(noise,))
+        )(target["v1"], target["c1"])
+        g2_next = per_head(g1_next, target["v2"], target["c2"], leaky)
+        # every head's forward pass on (s, a), y, its loss gradient and backward pass
+        g1 = heads(x, online["v1"], online["c1"], leaky)  # [heads, B, C1]
+        g2 = per_head(g1, online["v2"], online["c2"], leaky)
+        ys, q, dq, dz2 = jax.vmap(q_call, in_axes=(None, None, None, None, 0, 0, 0))(
+            g2_next, target, reward, done, g2, online["v3"], online["c3"])
+        y = ys[0]  # [B], the same for every head
+        dz1 = jax.vmap(functools.partial(common.backward, backend=backend, precision=precision),
+                       in_axes=(0, 0, 0, None))(dz2, online["v2"], g1, common.leaky_grad)
         loss = jnp.mean(jnp.square(q[:, : dims.batch] - y[: dims.batch]), axis=-1).sum()
         count = state.count + 1
         bc = common.bias_correction(adam, count)
         new = [dict(t) for t in (state.params, state.mu, state.nu, state.target)]
-        for (w, b), (xs, dy, per_head) in zip(
+        for (w, b), (xs, dy, x_per_head) in zip(
             [("v1", "c1"), ("v2", "c2"), ("v3", "c3")],
             [(x, dz1, False), (g1, dz2, True), (g2, dq, True)], strict=True,
         ):
-            w_state, b_state = update_heads(xs, dy, bc, state, w, b, per_head)
+            w_state, b_state = update_heads(xs, dy, bc, state, w, b, x_per_head)
             for tree, w_new, b_new in zip(new, w_state, b_state, strict=True):
                 tree[w], tree[b] = w_new, b_new
         params, mu, nu, target = new
