@@ -147,6 +147,8 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
     layer = functools.partial(common.forward, backend=backend, precision=precision)
     heads = jax.vmap(layer, in_axes=(None, 0, 0, None))  # one input, every head's layer
     per_head = jax.vmap(layer, in_axes=(0, 0, 0, None))  # each head's input
+    back_per_head = jax.vmap(functools.partial(common.backward, backend=backend,
+                                               precision=precision), in_axes=(0, 0, 0, None))
     rows = backend.rows_for_batch(p["B"])
     n_rows = p["B"] // rows
     twin = config.twin_critic
@@ -204,8 +206,7 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
         ys, q, dq, dz2 = jax.vmap(q_call, in_axes=(None, None, None, None, 0, 0, 0))(
             g2_next, target, reward, done, g2, online["v3"], online["c3"])
         y = ys[0]  # [B], the same for every head
-        dz1 = jax.vmap(functools.partial(common.backward, backend=backend, precision=precision),
-                       in_axes=(0, 0, 0, None))(dz2, online["v2"], g1, common.leaky_grad)
+        dz1 = back_per_head(dz2, online["v2"], g1, common.leaky_grad)
         loss = jnp.mean(jnp.square(q[:, : dims.batch] - y[: dims.batch]), axis=-1).sum()
         count = state.count + 1
         bc = common.bias_correction(adam, count)
