@@ -306,3 +306,49 @@ def test_a_population_over_devices_refuses_the_kernels():
         distributed.check_population_devices(2, pallas, available=2)
     distributed.check_population_devices(1, pallas, available=2)
     distributed.check_population_devices(2, Config(env="toy"), available=2)
+
+
+def test_at_the_papers_sizes_both_steps_take_td3s_gradients():
+    """400-300 networks, batch 100, ant's obs 27 and action 8: every layer is 8 programs of rows
+    by 8 of columns, summing over 8 chunks, where the small tests above fit one chunk. One step
+    each from td3's states: Adam's first moments (0.1 x the gradient) within float32 rounding
+    of `td3`'s, element by element. (The parameters themselves are not: after one step Adam
+    moves each by ~lr g / (|g| + eps), which for the few |g| near eps rounds differently.)"""
+    dims, config, learners, critic_params = _ant_sized()
+    config = config.replace(matmul_precision="float32")
+    actor, critic = make_actor(config, 8), make_critic(config)
+    actor_params = jax.tree.map(lambda x: x[0], learners)
+    td3 = make_td3(config, actor, critic)
+    keys = jax.random.split(jax.random.key(4), 5)
+    batch = Transition(
+        jax.random.normal(keys[0], (100, 27)),
+        jax.random.uniform(keys[1], (100, 8), minval=-1, maxval=1),
+        jax.random.normal(keys[2], (100,)),
+        jax.random.normal(keys[3], (100, 27)),
+        (jax.random.uniform(keys[4], (100,)) < 0.1).astype(jnp.float32),
+    )
+    noise = td3.target_noise(jax.random.key(5), 100)
+    kwargs = dict(max_action=1.0, precision=EXACT, backend=BACKEND)
+    critic_step_fn = critic_step.make_critic_step(dims, config, **kwargs)
+    actor_step_fn = actor_step.make_actor_step(dims, lr=config.actor_lr, **kwargs)
+    start = td3.init_critic(critic_params)
+
+    def both(start, actor_params):
+        xla_critic, _ = td3.update_critic_with_noise(noise, start, actor_params, batch)
+        padded, _ = critic_step_fn(critic_step.to_padded(dims, start),
+                                   actor_step.pad_actor(dims, actor_params), batch, noise)
+        xla_actor, _ = td3.update_actor(td3.init_actor(actor_params), critic_params, batch)
+        pallas_actor, _ = actor_step_fn(actor_step.init_padded(dims, actor_params),
+                                        actor_step.critic_head(dims, critic_params), batch.obs)
+        return (xla_critic.opt_state[0].mu, critic_step.unpad_critic(dims, padded.mu),
+                xla_actor.opt_state[0].mu, actor_step.unpad_actor(dims, pallas_actor.mu))
+
+    critic_want, critic_got, actor_want, actor_got = jax.jit(both)(start, actor_params)
+    for want, got in ((critic_want, critic_got), (actor_want, actor_got)):
+        assert jax.tree.structure(want) == jax.tree.structure(got)
+        for (path, w), g in zip(jax.tree_util.tree_leaves_with_path(want), jax.tree.leaves(got),
+                                strict=True):
+            scale = float(np.abs(np.asarray(w)).max())
+            assert scale > 0, jax.tree_util.keystr(path)
+            np.testing.assert_allclose(g, w, rtol=0, atol=1e-5 * scale,
+                                       err_msg=jax.tree_util.keystr(path))
