@@ -63,19 +63,18 @@ def capture_triton_ir(config: Config, obs: int, action: int) -> list[tuple[str, 
         padded_actor = actor_step.pad_actor(dims, actor_params)
         return c_step(critic_step.to_padded(dims, state), padded_actor, batch, batch.action)
 
-    captured, step = [], [""]
+    captured = []
     lower = registration.lowering.lower_jaxpr_to_triton_module
 
     def keep(jaxpr, *args, **kwargs):  # every pallas_call's Triton module, as it is lowered
         result = lower(jaxpr, *args, **kwargs)
         name = jaxpr.debug_info.func_name.strip("_") if jaxpr.debug_info else "kernel"
-        captured.append((f"{step[0]} {name}", result.module.operation.get_asm()))
+        captured.append((name, result.module.operation.get_asm()))  # the steps name them
         return result
 
     registration.lowering.lower_jaxpr_to_triton_module = keep
     try:
-        for step[0], fn, arg in (("actor", actor_fn, actor_params),
-                                 ("critic", critic_fn, td3.init_critic(critic_params))):
+        for fn, arg in ((actor_fn, actor_params), (critic_fn, td3.init_critic(critic_params))):
             jax.jit(fn).trace(arg).lower(lowering_platforms=("cuda",))
     finally:
         registration.lowering.lower_jaxpr_to_triton_module = lower

@@ -178,11 +178,13 @@ def test_every_kernel_and_its_matmul_precision_reach_triton(precision, tf32):
 
     kernels = capture_triton_ir(Config(env="toy", matmul_precision=precision), 27, 8)
     names = [name for name, _ in kernels]
-    forward = ["forward_kernel", "forward_kernel", "policy_input_kernel", "forward_kernel"]
-    assert names == [*(f"actor {k}" for k in forward), *["actor backward_kernel"] * 4,
-                     *["actor layer_kernel"] * 3, *(f"critic {k}" for k in forward),
-                     *["critic forward_kernel"] * 2, "critic q_kernel", "critic backward_kernel",
-                     *["critic layer_kernel"] * 3], names
+    assert names == [
+        "actor_h1", "actor_h2", "actor_u_and_critic_g1", "actor_critic_dz2", "actor_critic_dz1",
+        "actor_da3", "actor_da2", "actor_da1", "actor_adam_w1", "actor_adam_w2", "actor_adam_w3",
+        "critic_target_h1", "critic_target_h2", "critic_target_a_and_g1", "critic_target_g2",
+        "critic_g1", "critic_g2", "critic_y_q_dz2", "critic_dz1", "critic_adam_v1",
+        "critic_adam_v2", "critic_adam_v3",
+    ], names
     for name, ir in kernels:
         dots = re.findall(r"tt\.dot [^\n]*", ir)
         assert dots, name

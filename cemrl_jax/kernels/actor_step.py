@@ -94,27 +94,27 @@ def make_actor_step(dims: Dims, *, lr: float, max_action: float, precision,
     def step(state: PaddedActor, head: dict, obs):
         w = state.params
         obs = pad_to(obs, (p["B"], p["O"]))
-        h1 = layer(obs, w["w1"], w["b1"], jnp.tanh)
-        h2 = layer(h1, w["w2"], w["b2"], jnp.tanh)
+        h1 = layer(obs, w["w1"], w["b1"], jnp.tanh, name="actor_h1")
+        h2 = layer(h1, w["w2"], w["b2"], jnp.tanh, name="actor_h2")
         # u [B, A]: pi(s) / max_action; g1: the critic's first layer on (s, max_action u)
         g1, u = common.policy_input(obs, h2, w["w3"], w["b3"], head["v1"], head["c1"],
                                     lambda u: max_action * u, backend=backend,
-                                    precision=precision)
+                                    precision=precision, name="actor_u_and_critic_g1")
         dz2, q_terms = layer(g1, head["v2"], head["c2"], dz2_and_q, col_rows=(head["v3_row"],),
-                             n_out=2)
-        dz1 = back(dz2, head["v2"], g1, common.leaky_grad)
+                             n_out=2, name="actor_critic_dz2")
+        dz1 = back(dz2, head["v2"], g1, common.leaky_grad, name="actor_critic_dz1")
         da3 = back(dz1, head["v1"], u, lambda acc, u: acc * max_action * (1.0 - u * u),
-                   first_row=p["O"])
-        da2 = back(da3, w["w3"], h2, common.tanh_grad)
-        da1 = back(da2, w["w2"], h1, common.tanh_grad)
+                   first_row=p["O"], name="actor_da3")
+        da2 = back(da3, w["w3"], h2, common.tanh_grad, name="actor_da2")
+        da1 = back(da2, w["w2"], h1, common.tanh_grad, name="actor_da1")
         count = state.count + 1
         bc = common.bias_correction(adam, count)
         new, mu, nu = dict(w), dict(state.mu), dict(state.nu)
         for i, (x_i, dy) in enumerate([(obs, da1), (h1, da2), (h2, da3)], start=1):
             wi, bi = f"w{i}", f"b{i}"
             (new[wi], mu[wi], nu[wi]), (new[bi], mu[bi], nu[bi]) = layer_update(
-                x_i, dy, bc, (new[wi], mu[wi], nu[wi]), (new[bi], mu[bi], nu[bi])
-            )
+                x_i, dy, bc, (new[wi], mu[wi], nu[wi]), (new[bi], mu[bi], nu[bi]),
+                name=f"actor_adam_{wi}")
         loss = -(jnp.sum(q_terms) / dims.batch + head["c3"][0, 0])
         return PaddedActor(new, mu, nu, count), loss
 

@@ -198,13 +198,14 @@ def _forward_kernel(x, w, b, *refs, epilogue, n_tiles: int, n_cols: int, precisi
 
 
 def forward(x, w, b, epilogue, *, backend: Backend, precision, tiles=(), col_rows=(),
-            n_out: int = 1):
+            n_out: int = 1, name: str | None = None):
     """epilogue(x @ w + b, *tiles, *col_rows) -> `n_out` arrays [B, N]: one launch, a program a
     [rows, cols] tile of the output (cols = min(COLS, N)).
 
     x [B, K], w [K, N], b [1, N]; `tiles` are [B, N] arrays and `col_rows` [1, N] arrays, each
     given to the epilogue as the program's tile (e.g. target noise, a column of the next
-    layer). The epilogue may call `batch_mask` (the grid's axis 0 is the row blocks).
+    layer). The epilogue may call `batch_mask` (the grid's axis 0 is the row blocks). `name`
+    names the kernel (in a profiler's trace, `benchmarks.kernel_trace`).
     """
     (n_rows, k), n = x.shape, w.shape[1]
     rows, cols = backend.rows_for_batch(n_rows), min(COLS, n)
@@ -220,6 +221,7 @@ def forward(x, w, b, epilogue, *, backend: Backend, precision, tiles=(), col_row
                   *[tile] * len(tiles), *[col_row] * len(col_rows)],
         out_specs=[tile] * n_out,
         out_shape=[jax.ShapeDtypeStruct((n_rows, n), jnp.float32)] * n_out,
+        name=name,
         **backend.params(),
     )(x, w, b, *tiles, *col_rows)
     return outs[0] if n_out == 1 else tuple(outs)
@@ -235,7 +237,8 @@ def _backward_kernel(dy, w, h, dx, *, dact, first_row: int, precision):
     dx[...] = dact(acc, h[...])
 
 
-def backward(dy, w, h, dact, *, backend: Backend, precision, first_row: int = 0):
+def backward(dy, w, h, dact, *, backend: Backend, precision, first_row: int = 0,
+             name: str | None = None):
     """dact(dy @ w[first_row : first_row + M].T, h) [B, M], M = h's width: the gradient of a
     layer's input (its rows of W) through the input's activation. One launch, a program a tile.
 
@@ -252,6 +255,7 @@ def backward(dy, w, h, dact, *, backend: Backend, precision, first_row: int = 0)
         in_specs=[row_spec(rows, dy.shape[1]), whole_spec(w), tile],
         out_specs=tile,
         out_shape=jax.ShapeDtypeStruct((n_rows, m), jnp.float32),
+        name=name,
         **backend.params(),
     )(dy, w, h)
 
@@ -274,7 +278,8 @@ def _policy_input_kernel(obs, h2, w3, b3, v1, c1, *refs, act, n_tiles: int, prec
         u_out[...] = u
 
 
-def policy_input(obs, h2, w3, b3, v1, c1, act, *, backend: Backend, precision, tiles=()):
+def policy_input(obs, h2, w3, b3, v1, c1, act, *, backend: Backend, precision, tiles=(),
+                 name: str | None = None):
     """(g1, u): the policy's output layer u = tanh(h2 W3 + b3) [B, A] and, in the same launch,
     the critic's first layer on (s, act(u, *tiles)), g1 = leaky(x V1 + c1) [B, C1].
 
@@ -294,6 +299,7 @@ def policy_input(obs, h2, w3, b3, v1, c1, act, *, backend: Backend, precision, t
         out_specs=[pl.BlockSpec((rows, cols), lambda i, j: (i, j)), row_spec(rows, n_act)],
         out_shape=[jax.ShapeDtypeStruct((n_rows, n_c1), jnp.float32),
                    jax.ShapeDtypeStruct((n_rows, n_act), jnp.float32)],
+        name=name,
         **backend.params(),
     )(obs, h2, w3, b3, v1, c1, *tiles))
 
@@ -354,7 +360,7 @@ def _layer_kernel(*refs, adam: AdamConst, precision, tau):
 
 
 def make_layer_update(adam: AdamConst, precision, backend: Backend, tau: float | None = None):
-    """`update(x, dy, bc, w_state, b_state) -> (w_state, b_state)`: one layer's Adam step.
+    """`update(x, dy, bc, w_state, b_state, name) -> (w_state, b_state)`: one layer's Adam step.
 
     x [B, n_in], dy [B, n_out]; w_state = (W, mu, nu[, target]) [n_in, n_out] each; b_state the
     same for the bias, [1, n_out]; with `tau`, the targets' Polyak update too.
@@ -362,7 +368,7 @@ def make_layer_update(adam: AdamConst, precision, backend: Backend, tau: float |
     kernel = functools.partial(_layer_kernel, adam=adam, precision=precision, tau=tau)
     params = backend.params()
 
-    def update(x, dy, bc, w_state, b_state):
+    def update(x, dy, bc, w_state, b_state, name: str | None = None):
         w = w_state[0]
         tile_r, tile_c = min(COLS, w.shape[0]), min(COLS, w.shape[1])
         tile = pl.BlockSpec((tile_r, tile_c), lambda i, j: (i, j))
@@ -379,6 +385,7 @@ def make_layer_update(adam: AdamConst, precision, backend: Backend, tau: float |
             out_specs=[*[tile] * n, *[bias] * n],
             out_shape=[jax.ShapeDtypeStruct(a.shape, a.dtype) for a in operands[3:]],
             input_output_aliases={3 + k: k for k in range(2 * n)},
+            name=name,
             **params,
         )(*operands)
         return tuple(outs[:n]), tuple(outs[n:])

@@ -145,10 +145,13 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
     adam = common.AdamConst(config.critic_lr)
     layer_update = common.make_layer_update(adam, precision, backend, tau=config.tau)
     layer = functools.partial(common.forward, backend=backend, precision=precision)
-    heads = jax.vmap(layer, in_axes=(None, 0, 0, None))  # one input, every head's layer
-    per_head = jax.vmap(layer, in_axes=(0, 0, 0, None))  # each head's input
-    back_per_head = jax.vmap(functools.partial(common.backward, backend=backend,
-                                               precision=precision), in_axes=(0, 0, 0, None))
+    back = functools.partial(common.backward, backend=backend, precision=precision)
+
+    def heads(x, w, b, act, name: str, x_per_head: bool = False):  # every head's layer, a launch
+        return jax.vmap(lambda x, w, b: layer(x, w, b, act, name=name),
+                        in_axes=(0 if x_per_head else None, 0, 0))(x, w, b)
+
+    per_head = functools.partial(heads, x_per_head=True)  # each head on its own input
     rows = backend.rows_for_batch(p["B"])
     n_rows = p["B"] // rows
     twin = config.twin_critic
@@ -171,12 +174,13 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
             out_shape=[jax.ShapeDtypeStruct((p["B"],), jnp.float32)] * 2
             + [jax.ShapeDtypeStruct((p["B"], OUT), jnp.float32),
                jax.ShapeDtypeStruct((p["B"], p["C2"]), jnp.float32)],
+            name="critic_y_q_dz2",
             **backend.params(),
         )(g2_next, target["v3"], target["c3"], reward, done, g2, v3, c3)
 
     def update_heads(x, dy, bc, state: PaddedCritic, w: str, b: str, x_per_head: bool):
         def one(x, dy, w_state, b_state):
-            return layer_update(x, dy, bc, w_state, b_state)
+            return layer_update(x, dy, bc, w_state, b_state, name=f"critic_adam_{w}")
 
         trees = (state.params, state.mu, state.nu, state.target)
         return jax.vmap(one, in_axes=(0 if x_per_head else None, 0, 0, 0))(
@@ -192,21 +196,23 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
         reward, done = pad_to(batch.reward, (p["B"],)), pad_to(batch.done, (p["B"],))
         target, online = state.target, state.params
         # y: the target actor's action on s', every target head on (s', a')
-        h1 = layer(next_obs, actor["w1"], actor["b1"], jnp.tanh)
-        h2 = layer(h1, actor["w2"], actor["b2"], jnp.tanh)
+        h1 = layer(next_obs, actor["w1"], actor["b1"], jnp.tanh, name="critic_target_h1")
+        h2 = layer(h1, actor["w2"], actor["b2"], jnp.tanh, name="critic_target_h2")
         g1_next, _ = jax.vmap(  # every target head's first layer on (s', a'), a' in the launch
             lambda v1, c1: common.policy_input(next_obs, h2, actor["w3"], actor["b3"], v1, c1,
                                                target_action, backend=backend,
-                                               precision=precision, tiles=(noise,))
+                                               precision=precision, tiles=(noise,),
+                                               name="critic_target_a_and_g1")
         )(target["v1"], target["c1"])
-        g2_next = per_head(g1_next, target["v2"], target["c2"], leaky)
+        g2_next = per_head(g1_next, target["v2"], target["c2"], leaky, name="critic_target_g2")
         # every head's forward pass on (s, a), y, its loss gradient and backward pass
-        g1 = heads(x, online["v1"], online["c1"], leaky)  # [heads, B, C1]
-        g2 = per_head(g1, online["v2"], online["c2"], leaky)
+        g1 = heads(x, online["v1"], online["c1"], leaky, name="critic_g1")  # [heads, B, C1]
+        g2 = per_head(g1, online["v2"], online["c2"], leaky, name="critic_g2")
         ys, q, dq, dz2 = jax.vmap(q_call, in_axes=(None, None, None, None, 0, 0, 0))(
             g2_next, target, reward, done, g2, online["v3"], online["c3"])
         y = ys[0]  # [B], the same for every head
-        dz1 = back_per_head(dz2, online["v2"], g1, common.leaky_grad)
+        dz1 = jax.vmap(lambda dz2, v2, g1: back(dz2, v2, g1, common.leaky_grad,
+                                                name="critic_dz1"))(dz2, online["v2"], g1)
         loss = jnp.mean(jnp.square(q[:, : dims.batch] - y[: dims.batch]), axis=-1).sum()
         count = state.count + 1
         bc = common.bias_correction(adam, count)
