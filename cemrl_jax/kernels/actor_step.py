@@ -103,7 +103,7 @@ def make_actor_step(dims: Dims, *, lr: float, max_action: float, precision,
         dz2, q_terms = layer(g1, head["v2"], head["c2"], dz2_and_q, col_rows=(head["v3_row"],),
                              n_out=2, name="actor_critic_dz2")
         dz1 = back(dz2, head["v2"], g1, common.leaky_grad, name="actor_critic_dz1")
-        da3 = back(dz1, head["v1"], u, lambda acc, u: acc * max_action * (1.0 - u * u),
+        da3 = back(dz1, head["v1"], u, lambda acc, u: max_action * common.tanh_grad(acc, u),
                    first_row=p["O"], name="actor_da3")
         da2 = back(da3, w["w3"], h2, common.tanh_grad, name="actor_da2")
         da1 = back(da2, w["w2"], h1, common.tanh_grad, name="actor_da1")

@@ -128,8 +128,8 @@ def dots(precision):
     return dot, dot_t
 
 
-def leaky(z):
-    return jnp.where(z > 0, z, LEAK * z)
+def leaky(z):  # the critic's activation, as networks.MLP applies it
+    return jax.nn.leaky_relu(z, LEAK)
 
 
 def leaky_slope(z):  # also right for leaky(z) in place of z: it has z's sign

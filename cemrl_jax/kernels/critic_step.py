@@ -106,12 +106,16 @@ def from_padded(dims: Dims, padded: PaddedCritic, like) -> Any:
     )
 
 
+def _column_0(rows: int):
+    """[rows, 16]: the real column of a head's padded output layer."""
+    return lax.broadcasted_iota(jnp.int32, (rows, OUT), 1) == 0
+
+
 def _output_q(dot, g2, v3, c3, rows: int, width: int):
     """q [rows] of a head's output layer: g2(k), v3(k) load its last hidden layer's columns k
     and v3's rows k, c3 [1, 16]."""
-    col0 = lax.broadcasted_iota(jnp.int32, (rows, OUT), 1) == 0
     q = common.k_sum(dot, g2, v3, width, jnp.zeros((rows, OUT)))
-    return jnp.sum(jnp.where(col0, q + c3, 0.0), axis=1)
+    return jnp.sum(jnp.where(_column_0(rows), q + c3, 0.0), axis=1)
 
 
 def _q_kernel(g2_next, v3_next, c3_next, reward, done, g2, v3, c3, y_out, q_out, dq_out, dz2_out,
@@ -127,8 +131,8 @@ def _q_kernel(g2_next, v3_next, c3_next, reward, done, g2, v3, c3, y_out, q_out,
     y_out[...] = y
     q = _output_q(dot, lambda k: g2[:, k], lambda k: v3[k, :], c3[...], rows, width)
     q_out[...] = q
-    col0 = lax.broadcasted_iota(jnp.int32, (rows, OUT), 1) == 0
-    dq = jnp.where(common.batch_mask(batch, rows) & col0, 2.0 * (q - y)[:, None] / batch, 0.0)
+    dq = jnp.where(common.batch_mask(batch, rows) & _column_0(rows),
+                   2.0 * (q - y)[:, None] / batch, 0.0)
     dq_out[...] = dq
 
     def back(cols):
