@@ -104,13 +104,13 @@ class Config:
     # The steps of CEM-RL's actor and critic blocks: xla (JAX's autodiff and optax's Adam) |
     # pallas (the same maths as a few hand-written kernels, cemrl_jax/kernels/: float32 rounding
     # apart; the paper's networks only: 2 hidden layers each, a tanh actor, no layer norm; the
-    # critic's with flat_optimizer=false; on a CPU they run in Pallas' interpreter; not yet
-    # timed on a card, benchmarks/RESULTS.md 2026-12-25 (d))
+    # critic's with flat_optimizer=false; on a CPU they run in Pallas' interpreter; not faster
+    # than xla on an H200 yet, benchmarks/RESULTS.md 2026-12-25 (e))
     actor_step_impl: str = "xla"
     critic_step_impl: str = "xla"  # the same choice for the critic blocks' steps
     # Triton's options for the pallas steps' kernels on a GPU (the same results whatever they are)
     kernel_warps: int = 4  # Triton warps per program of the pallas steps' kernels
-    kernel_stages: int = 2  # Triton stages of pipelined loads in those kernels' tile loops
+    kernel_stages: int = 3  # Triton stages of pipelined loads in those kernels' tile loops
     kernel_rows: int = 16  # batch rows of one program's output tile (a power of 2)
     # --- TD3 ----------------------------------------------------------------------------------
     actor_lr: float = 1e-3  # Adam learning rate of the learners (a fresh Adam each generation)
@@ -128,7 +128,7 @@ class Config:
     eval_every: int = 5000
     max_generations: int = 0  # size of the metrics log of train(); 0 = the worst case bound
     # --- speed (never changes results) ---------------------------------------------------------
-    loop_unroll: int = 8  # gradient steps per while-loop iteration (masked tail: the same steps)
+    loop_unroll: int = 8  # gradient steps per while iteration (then the rest one at a time)
     flat_optimizer: bool = False  # Adam over one flat vector (optax.flatten): fewer kernels
     # Draw a whole gradient block's minibatch indices (and target noise) before its loop instead
     # of step by step; step i draws from fold_in(block key, i) either way, so the numbers agree.

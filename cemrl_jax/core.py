@@ -80,22 +80,24 @@ def concat(*trees: Params) -> Params:
 def fori_loop(num_steps, body, carry, unroll: int = 1):
     """`lax.fori_loop(0, num_steps, body, carry)` with `unroll` steps per while iteration.
 
-    `num_steps` is traced (it is data-dependent). Each while iteration runs `unroll` steps and
-    keeps a step's result only where its index is < num_steps, so the result is exactly that of
-    the plain loop; fewer iterations mean fewer loop-condition round trips on the GPU.
+    `num_steps` is traced (it is data-dependent). A first loop runs num_steps // unroll
+    iterations of `unroll` steps, a second the num_steps % unroll steps left, one an iteration:
+    the steps of the plain loop, in its order, with no step masked out. Fewer iterations mean
+    fewer loop-condition round trips on the GPU, and no select over the carry after each step
+    (a hand-written kernel's outputs could not fuse one, and it would keep the old carry alive,
+    so XLA would copy every buffer a kernel updates in place).
     """
     if unroll == 1:
         return jax.lax.fori_loop(0, num_steps, body, carry)
 
     def chunk(c, carry):
         for j in range(unroll):
-            i = c * unroll + j
-            keep = i < num_steps
-            new = body(i, carry)
-            carry = jax.tree.map(lambda a, b, keep=keep: jnp.where(keep, a, b), new, carry)
+            carry = body(c * unroll + j, carry)
         return carry
 
-    return jax.lax.fori_loop(0, (num_steps + unroll - 1) // unroll, chunk, carry)
+    full = num_steps // unroll
+    carry = jax.lax.fori_loop(0, full, chunk, carry)
+    return jax.lax.fori_loop(full * unroll, num_steps, body, carry)
 
 
 # --- environment, networks, episodes -----------------------------------------------------------

@@ -2,11 +2,12 @@
 `presample_draws`, and the actor loss evaluating head 1 of the critic only.
 
 `loop_unroll` (fewer while-loop round trips on a GPU) computes the same steps.
-The unrolled loop runs `unroll` steps per iteration and keeps a step only where its index is below
-the traced step count, so it runs exactly the steps of the plain loop. It is the same computation,
-not the same program: XLA may order a reduction differently inside a larger loop body, so a
-gradient can differ in its last bit (on CPU we see ~1e-9 in the Adam moments of one bias); hence
-exact equality for the loop itself and a tight tolerance for whole generations.
+The unrolled loop runs `unroll` steps per iteration for as many whole groups as the traced step
+count holds, then the rest one at a time, so it runs exactly the steps of the plain loop. It is
+the same computation, not the same program: XLA may order a reduction differently inside a
+larger loop body, so a gradient can differ in its last bit (on CPU we see ~1e-9 in the Adam
+moments of one bias); hence exact equality for the loop itself and a tight tolerance for whole
+generations.
 """
 
 from __future__ import annotations
