@@ -106,14 +106,14 @@ def test_padding_stays_zero_and_adam_counts_the_steps():
     for tree in (state.params, state.mu, state.nu):
         for i in range(3):
             w, b = np.asarray(tree[f"w{i + 1}"]), np.asarray(tree[f"b{i + 1}"])
-            assert w.shape == (_pow2_of(dims, i), _pow2_of(dims, i + 1))
+            assert w.shape == (_padded_width(dims, i), _padded_width(dims, i + 1))
             outside = np.ones(w.shape, bool)
             outside[: real[i], : real[i + 1]] = False
             assert not w[outside].any() and not b[0, real[i + 1] :].any()
     assert np.abs(state.nu["w2"][: real[1], : real[2]]).max() > 0
 
 
-def _pow2_of(dims, i):
+def _padded_width(dims, i):
     p = dims.padded
     return [p["O"], p["H1"], p["H2"], p["A"]][i]
 
@@ -182,7 +182,7 @@ def test_every_kernel_and_its_matmul_precision_reach_triton(precision, tf32):
         "actor_h1", "actor_h2", "actor_u_and_critic_g1", "actor_critic_dz2", "actor_critic_dz1",
         "actor_da3", "actor_da2", "actor_da1", "actor_adam_w1", "actor_adam_w2", "actor_adam_w3",
         "critic_target_h1", "critic_target_h2", "critic_target_a_and_g1", "critic_target_g2",
-        "critic_g1", "critic_g2", "critic_y_q_dz2", "critic_dz1", "critic_adam_v1",
+        "critic_g1", "critic_g2", "critic_dz1", "critic_adam_v1",
         "critic_adam_v2", "critic_adam_v3",
     ], names
     for name, ir in kernels:

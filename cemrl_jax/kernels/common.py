@@ -1,7 +1,10 @@
 """What the hand-written learner steps share: padded sizes, the layer kernels, Adam.
 
 Triton's tiles have power-of-two sides, so every axis is padded once per gradient block (never
-per step). Zero padding stays zero: its gradients are zero, so Adam never moves it.
+per step): the batch and the narrow inputs and outputs to powers of two, a hidden layer's width
+to a multiple of COLS (400 -> 448, 300 -> 320), since a kernel only ever loads a hidden layer
+COLS columns at a time (a block may be any size; a load must be a power of two). Zero padding
+stays zero: its gradients are zero, so Adam never moves it.
 
 A step is a chain of layer kernels, each spread over the card: its grid tiles the layer's output
 (`kernel_rows` batch rows x COLS columns a program), and each program sums its tile over the
@@ -36,8 +39,13 @@ def pow2(n: int, least: int = 16) -> int:
     return max(least, 1 << (int(n) - 1).bit_length())
 
 
+def cols_multiple(n: int) -> int:
+    """n rounded up to a multiple of COLS: a hidden layer's padded width."""
+    return -(-int(n) // COLS) * COLS
+
+
 class Dims(NamedTuple):
-    """Real sizes; `padded` gives their power-of-two sizes."""
+    """Real sizes; `padded` gives their padded sizes."""
 
     batch: int
     obs: int
@@ -61,10 +69,10 @@ class Dims(NamedTuple):
             "O": o,
             "A": a,
             "X": pow2(o + a),  # the critic's input: obs rows [0, O), action rows [O, O + A)
-            "H1": pow2(self.actor_hidden[0], COLS),
-            "H2": pow2(self.actor_hidden[1], COLS),
-            "C1": pow2(self.critic_hidden[0], COLS),
-            "C2": pow2(self.critic_hidden[1], COLS),
+            "H1": cols_multiple(self.actor_hidden[0]),
+            "H2": cols_multiple(self.actor_hidden[1]),
+            "C1": cols_multiple(self.critic_hidden[0]),
+            "C2": cols_multiple(self.critic_hidden[1]),
         }
 
 
@@ -95,7 +103,7 @@ class Backend(NamedTuple):
 
     interpret: bool
     num_warps: int = 4  # per program (Config.kernel_warps)
-    num_stages: int = 2  # software-pipelined loads in the tiles' loops (Config.kernel_stages)
+    num_stages: int = 3  # software-pipelined loads in the tiles' loops (Config.kernel_stages)
     rows: int = 16  # batch rows of a program's output tile (Config.kernel_rows)
 
     @classmethod

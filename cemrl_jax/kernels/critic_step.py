@@ -8,14 +8,16 @@ layer go in one launch (`jax.vmap` adds a grid axis):
   target    a' = pi(s') through the actor's three layers (+ the clipped noise, clipped to the
             action range, for TD3), its last layer in the launch of every target head's first
             layer on (s', a') (`common.policy_input`), then their second layers;
-  forward   every head's g1 = leaky(x V1 + c1), g2 = leaky(g1 V2 + c2), then in one launch
+  forward   every head's g1 = leaky(x V1 + c1), g2 = leaky(g1 V2 + c2); the second layers'
+            launches (target and online) also write each element's term of q, g2 * v3^T, so
             y = r + discount (1 - done) min_j Q'_j, q_j, dL/dq_j = 2 (q_j - y) / B and
-            dL/dz2 = dL/dq v3^T * leaky'(g2) (`_q_kernel`);
+            dL/dz2 = dL/dq v3^T * leaky'(g2) are row sums and elementwise terms, left to XLA
+            (a kernel would take every row's sums in one program: a chain of ~20 tiles);
   backward  dz1 = dz2 V2^T * leaky'(g1);
   update    one per critic layer, every head in one launch (`common.make_layer_update` with the
             Polyak step): dW = X^T dY, Adam, target <- tau W + (1 - tau) target.
 
-11 kernel launches (XLA's step: 34).
+10 kernel launches and XLA's fusions for y, q and the loss gradient (XLA's step: 34 launches).
 
 The padded critic keeps every head's layers with a leading [num_critics] axis: v1 [X, C1]
 (obs rows [0, O), action rows [O, O + A) of the padded sizes), c1 [1, C1], v2 [C1, C2],
@@ -30,8 +32,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax import lax
-from jax.experimental import pallas as pl
 
 from cemrl_jax.kernels import common
 from cemrl_jax.kernels.actor_step import pad_actor
@@ -106,41 +106,6 @@ def from_padded(dims: Dims, padded: PaddedCritic, like) -> Any:
     )
 
 
-def _column_0(rows: int):
-    """[rows, 16]: the real column of a head's padded output layer."""
-    return lax.broadcasted_iota(jnp.int32, (rows, OUT), 1) == 0
-
-
-def _output_q(dot, g2, v3, c3, rows: int, width: int):
-    """q [rows] of a head's output layer: g2(k), v3(k) load its last hidden layer's columns k
-    and v3's rows k, c3 [1, 16]."""
-    q = common.k_sum(dot, g2, v3, width, jnp.zeros((rows, OUT)))
-    return jnp.sum(jnp.where(_column_0(rows), q + c3, 0.0), axis=1)
-
-
-def _q_kernel(g2_next, v3_next, c3_next, reward, done, g2, v3, c3, y_out, q_out, dq_out, dz2_out,
-              *, discount: float, batch: int, precision):
-    """One head, a block of rows: y = r + discount (1 - done) min_j Q'_j (g2_next: every target
-    head's [heads, rows, C2]), q, dL/dq = 2 (q - y) / B (column 0 of [rows, 16]) and
-    dL/dz2 = dL/dq v3^T * leaky'(g2)."""
-    dot, dot_t = common.dots(precision)
-    heads, rows, width = g2_next.shape
-    next_q = [_output_q(dot, lambda k, j=j: g2_next[j, :, k], lambda k, j=j: v3_next[j, k, :],
-                        c3_next[j], rows, width) for j in range(heads)]
-    y = reward[...] + discount * (1.0 - done[...]) * functools.reduce(jnp.minimum, next_q)
-    y_out[...] = y
-    q = _output_q(dot, lambda k: g2[:, k], lambda k: v3[k, :], c3[...], rows, width)
-    q_out[...] = q
-    dq = jnp.where(common.batch_mask(batch, rows) & _column_0(rows),
-                   2.0 * (q - y)[:, None] / batch, 0.0)
-    dq_out[...] = dq
-
-    def back(cols):
-        dz2_out[:, cols] = dot_t(dq, v3[cols, :]) * leaky_slope(g2[:, cols])
-
-    common.for_chunks(width, back)
-
-
 def make_critic_step(dims: Dims, config, *, max_action: float, precision,
                      backend: common.Backend):
     """`step(PaddedCritic, padded actor params, batch, noise) -> (PaddedCritic, loss)`:
@@ -151,36 +116,26 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
     layer = functools.partial(common.forward, backend=backend, precision=precision)
     back = functools.partial(common.backward, backend=backend, precision=precision)
 
-    def heads(x, w, b, act, name: str, x_per_head: bool = False):  # every head's layer, a launch
-        return jax.vmap(lambda x, w, b: layer(x, w, b, act, name=name),
-                        in_axes=(0 if x_per_head else None, 0, 0))(x, w, b)
+    def heads(x, w, b, act, name: str, x_per_head: bool = False, col_rows=(), n_out=1):
+        """Every head's layer in one launch: w, b and `col_rows` [heads, 1, N] per head."""
+        return jax.vmap(lambda x, w, b, *cols: layer(x, w, b, act, col_rows=cols, n_out=n_out,
+                                                      name=name),
+                        in_axes=(0 if x_per_head else None, 0, 0, *[0] * len(col_rows)))(
+            x, w, b, *col_rows)
 
     per_head = functools.partial(heads, x_per_head=True)  # each head on its own input
-    rows = backend.rows_for_batch(p["B"])
-    n_rows = p["B"] // rows
     twin = config.twin_critic
+    real = jnp.arange(p["B"]) < dims.batch  # [B]: the batch's real rows
 
     def target_action(u, noise):  # u = tanh(...) of the target actor's output layer
         action = max_action * u
         return jnp.clip(action + noise, -max_action, max_action) if twin else action
 
-    def q_call(g2_next, target, reward, done, g2, v3, c3):  # one head; vmapped below
-        kernel = functools.partial(_q_kernel, discount=config.discount, batch=dims.batch,
-                                   precision=precision)
-        row, row_c2 = common.row_spec(rows), common.row_spec(rows, p["C2"])
-        return pl.pallas_call(
-            kernel,
-            grid=(n_rows,),
-            in_specs=[pl.BlockSpec((g2_next.shape[0], rows, p["C2"]), lambda i: (0, i, 0)),
-                      common.whole_spec(target["v3"]), common.whole_spec(target["c3"]),
-                      row, row, row_c2, common.whole_spec(v3), common.whole_spec(c3)],
-            out_specs=[row, row, common.row_spec(rows, OUT), row_c2],
-            out_shape=[jax.ShapeDtypeStruct((p["B"],), jnp.float32)] * 2
-            + [jax.ShapeDtypeStruct((p["B"], OUT), jnp.float32),
-               jax.ShapeDtypeStruct((p["B"], p["C2"]), jnp.float32)],
-            name="critic_y_q_dz2",
-            **backend.params(),
-        )(g2_next, target["v3"], target["c3"], reward, done, g2, v3, c3)
+    def v3_row(head):  # [heads, 1, C2]: the output layer's real column, as a row
+        return head["v3"][:, :, 0][:, None]
+
+    def q_of(terms, head):  # [heads, B]: q from a second layer's terms, g2 * v3^T
+        return jnp.sum(terms, axis=-1) + head["c3"][:, :, 0]
 
     def update_heads(x, dy, bc, state: PaddedCritic, w: str, b: str, x_per_head: bool):
         def one(x, dy, w_state, b_state):
@@ -208,13 +163,19 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
                                                precision=precision, tiles=(noise,),
                                                name="critic_target_a_and_g1")
         )(target["v1"], target["c1"])
-        g2_next = per_head(g1_next, target["v2"], target["c2"], leaky, name="critic_target_g2")
+        next_terms = per_head(g1_next, target["v2"], target["c2"],
+                              lambda z, v3: leaky(z) * v3, col_rows=(v3_row(target),),
+                              name="critic_target_g2")  # [heads, B, C2]
         # every head's forward pass on (s, a), y, its loss gradient and backward pass
         g1 = heads(x, online["v1"], online["c1"], leaky, name="critic_g1")  # [heads, B, C1]
-        g2 = per_head(g1, online["v2"], online["c2"], leaky, name="critic_g2")
-        ys, q, dq, dz2 = jax.vmap(q_call, in_axes=(None, None, None, None, 0, 0, 0))(
-            g2_next, target, reward, done, g2, online["v3"], online["c3"])
-        y = ys[0]  # [B], the same for every head
+        g2, terms = per_head(g1, online["v2"], online["c2"],
+                             lambda z, v3: (leaky(z), leaky(z) * v3),
+                             col_rows=(v3_row(online),), n_out=2, name="critic_g2")
+        y = reward + config.discount * (1.0 - done) * jnp.min(q_of(next_terms, target), axis=0)
+        q = q_of(terms, online)  # [heads, B]
+        dq = jnp.where(real, 2.0 * (q - y) / dims.batch, 0.0)  # [heads, B]
+        dz2 = dq[..., None] * v3_row(online) * leaky_slope(g2)  # [heads, B, C2]
+        dq = pad_to(dq[..., None], (*dq.shape, OUT))  # [heads, B, 16]: v3's gradient, column 0
         dz1 = jax.vmap(lambda dz2, v2, g1: back(dz2, v2, g1, common.leaky_grad,
                                                 name="critic_dz1"))(dz2, online["v2"], g1)
         loss = jnp.mean(jnp.square(q[:, : dims.batch] - y[: dims.batch]), axis=-1).sum()
