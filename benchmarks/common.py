@@ -138,6 +138,27 @@ def write_json(path: str | None, payload: dict) -> None:
                   f, indent=2)
 
 
+def parse_variants(text: str) -> list[tuple[str, dict]]:
+    """`"default;presample_draws=true flat_optimizer=true"` -> [(label, overrides), ...]; a key
+    that is not a Config field stops here, before anything compiles."""
+    import dataclasses
+
+    from cemrl_jax import Config
+
+    known = {f.name for f in dataclasses.fields(Config)}
+    variants = []
+    for label in (v.strip() for v in text.split(";")):
+        if label:
+            changes = {} if label == "default" else parse_overrides(label.split())
+            unknown = sorted(set(changes) - known)
+            if unknown:
+                raise SystemExit(f"--variants {label!r}: unknown Config keys {unknown}")
+            variants.append((label, changes))
+    if not variants:
+        raise SystemExit("--variants names no variant")
+    return variants
+
+
 def parse_overrides(pairs) -> dict:
     """`["episode_length=100", "actor_hidden=[64,64]", "flat_optimizer=true"]` -> typed Config
     overrides (true/false as on the command line of `experiments.run`)."""

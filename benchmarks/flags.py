@@ -73,7 +73,7 @@ def main(argv=None):
             continue
         result = json.load(open(out))
         for row in result["rows"]:
-            rows.append({"variant": name, **row})
+            rows.append({**row, "variant": name})
             print(rows[-1], flush=True)
         card = result["card"]
     print(f"card: {card}")

@@ -12,6 +12,11 @@ step. That is the floor to hold an N-seed run against, not N times the one-seed 
 
     python -m benchmarks.floor --envs ant,halfcheetah,hopper --json out/floor.json
     python -m benchmarks.floor --envs ant --seeds 1,10
+    python -m benchmarks.floor --envs ant --parts learner --seeds 1,10 \
+        --variants "default;actor_step_impl=pallas critic_step_impl=pallas"
+
+`--variants` measures several settings in one process, on the same card, one row each (every
+row is printed as it is measured, so a stopped job keeps the finished ones).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from benchmarks.common import (
     header,
     median_time,
     parse_overrides,
+    parse_variants,
     table,
     write_json,
 )
@@ -176,8 +182,8 @@ def measure(envs, backend: str, config: Config, parts=("env", "learner"),
     return rows
 
 
-COLUMNS = ["env", "backend", "seeds", "batch", "env_step_ms", "critic_step_us", "actor_step_us",
-           "empty_iter_us", "gen_floor_s", "run_floor_s (1M)"]
+COLUMNS = ["variant", "env", "backend", "seeds", "batch", "env_step_ms", "critic_step_us",
+           "actor_step_us", "empty_iter_us", "gen_floor_s", "run_floor_s (1M)"]
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -189,18 +195,28 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--parts", default="env,learner")
     parser.add_argument("--seeds", default="1",
                         help="comma-separated num_seeds: every piece vmapped over that many seeds")
+    parser.add_argument("--variants", default="default",
+                        help="';'-separated sets of Config overrides (on top of --set), measured "
+                             "one after another in this process, e.g. 'default;kernel_stages=2'")
     return parser
 
 
 def main(argv=None):
     args = make_parser().parse_args(argv)
     config = Config(loop_unroll=args.loop_unroll, **parse_overrides(args.set))
-    rows = measure(args.envs.split(","), args.backend, config, args.parts.split(","),
-                   tuple(map(int, args.seeds.split(","))))
+    variants = parse_variants(args.variants)
+    for _, changes in variants:  # every variant's values checked before anything compiles
+        config.replace(**changes)
     print(header())
     print(f"loop_unroll={args.loop_unroll}" + "".join(f" {pair}" for pair in args.set))
+    rows = []
+    for label, changes in variants:
+        for row in measure(args.envs.split(","), args.backend, config.replace(**changes),
+                           args.parts.split(","), tuple(map(int, args.seeds.split(",")))):
+            rows.append({"variant": label, **row})
+            print(rows[-1], flush=True)
+        write_json(args.json, {"rows": rows, "loop_unroll": args.loop_unroll, "set": args.set})
     print(table(rows, COLUMNS))
-    write_json(args.json, {"rows": rows, "loop_unroll": args.loop_unroll, "set": args.set})
     return rows
 
 

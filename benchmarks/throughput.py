@@ -27,7 +27,6 @@ population (rollouts, buffer insert, CEM); the gradient phase does not depend on
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 import jax
@@ -40,6 +39,7 @@ from benchmarks.common import (
     locked_call,
     median_time,
     parse_overrides,
+    parse_variants,
     table,
     timed_compile,
     write_json,
@@ -253,17 +253,6 @@ def make_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def parse_variants(text: str) -> list[tuple[str, dict]]:
-    """`"default;presample_draws=true flat_optimizer=true"` -> [(label, overrides), ...]."""
-    variants = []
-    for label in (v.strip() for v in text.split(";")):
-        if label:
-            variants.append((label, {} if label == "default" else parse_overrides(label.split())))
-    if not variants:
-        raise SystemExit("--variants names no variant")
-    return variants
-
-
 def main(argv=None):
     args = make_parser().parse_args(argv)
     overrides = parse_overrides(args.set)
@@ -275,10 +264,7 @@ def main(argv=None):
     for name in args.envs.split(","):
         config = Config(env=name, backend=args.backend, loop_unroll=args.loop_unroll, **overrides)
         env = env_from_config(config)
-        for label, changes in variants:  # every variant checked before anything compiles
-            unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(Config)})
-            if unknown:
-                raise SystemExit(f"--variants {label!r}: unknown Config keys {unknown}")
+        for _, changes in variants:  # every variant's values checked before anything compiles
             config.replace(**changes)
         floors = {}
         for n in () if args.no_floors else sorted({*seeds, *phase_seeds}):

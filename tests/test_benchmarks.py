@@ -111,7 +111,7 @@ def test_every_suite_job_parses_and_names_real_fields(name):
     for key in parse_overrides(getattr(args, "set", [])):
         assert key in known, f"job {name}: unknown override {key}"
     if module == "benchmarks.throughput":
-        from benchmarks.throughput import parse_variants
+        from benchmarks.common import parse_variants
 
         for label, changes in parse_variants(args.variants):
             assert set(changes) <= known, f"job {name}: variant {label!r}"
@@ -217,6 +217,37 @@ def test_floor_rows_name_their_seeds_and_batch():
                                           r["actor_step_us"] / 1e6, config,
                                           config.pop_size * config.episode_length)
         assert r["gen_floor_s"] == pytest.approx(expected) and r["gen_floor_s"] > 0
+
+
+def test_floor_variants_measure_each_setting_on_top_of_set(monkeypatch, tmp_path):
+    """Each `--variants` entry is measured with its overrides over `--set`'s, in order, its rows
+    labelled and saved as they come; an unknown key stops before anything is measured."""
+    import json
+
+    from benchmarks import floor
+
+    measured = []
+
+    def measure(envs, backend, config, parts, seeds):
+        measured.append((config.presample_draws, config.kernel_stages, config.batch_size))
+        return [{"env": envs[0], "seeds": n, "critic_step_us": float(len(measured))}
+                for n in seeds]
+
+    monkeypatch.setattr(floor, "measure", measure)
+    out_json = tmp_path / "floor.json"
+    args = ["--envs", "toy", "--parts", "learner", "--seeds", "1,3", "--set", *_TINY_SET,
+            "--json", str(out_json)]
+    floor.main([*args, "--variants", "default;presample_draws=true kernel_stages=2"])
+    assert measured == [(False, 3, 16), (True, 2, 16)]
+    rows = json.loads(out_json.read_text())["rows"]
+    assert [(r["variant"], r["seeds"], r["critic_step_us"]) for r in rows] == [
+        ("default", 1, 1.0), ("default", 3, 1.0),
+        ("presample_draws=true kernel_stages=2", 1, 2.0),
+        ("presample_draws=true kernel_stages=2", 3, 2.0)]
+    measured.clear()
+    with pytest.raises(SystemExit, match="unknown Config keys \\['kernel_stage'\\]"):
+        floor.main([*args, "--variants", "default;kernel_stage=2"])
+    assert measured == []
 
 
 def test_algorithms_resume_continues_its_own_run_and_refuses_another(tmp_path, capsys):
