@@ -160,16 +160,6 @@ def k_sum(dot, a, b, k: int, init):
                                                                  b(chunk(i, size))), init)
 
 
-def for_chunks(n: int, body) -> None:
-    """body(cols) for every COLS-wide chunk of n columns."""
-
-    def run(j, carry):
-        body(chunk(j))
-        return carry
-
-    lax.fori_loop(0, n // COLS, run, 0)
-
-
 def batch_mask(batch: int, rows: int):
     """[rows, 1]: whether this program's `rows` rows are real batch rows (not padding)."""
     index = pl.program_id(0) * rows + lax.broadcasted_iota(jnp.int32, (rows, 1), 0)
