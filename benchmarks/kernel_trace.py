@@ -30,7 +30,16 @@ from pathlib import Path
 
 import jax
 
-from benchmarks.common import benchmark_parser, block, header, parse_overrides, table, write_json
+from benchmarks.common import (
+    benchmark_parser,
+    block,
+    compiled,
+    exclusive,
+    header,
+    parse_overrides,
+    table,
+    write_json,
+)
 from benchmarks.floor import learner_programs
 from cemrl_jax import Config
 from cemrl_jax.envs import env_from_config, observation_size
@@ -86,12 +95,15 @@ def read_trace(log_dir: Path) -> dict:
 
 def trace_block(fn, args, steps: int, keep: Path | None = None) -> tuple[list[dict], dict]:
     """One call of a compiled block of `steps` steps, traced: `summarize` of its kernels. With
-    `keep`, the profiler's files stay there (for Perfetto's UI, or to read again)."""
-    block(fn(*args))  # compile and warm up outside the trace
+    `keep`, the profiler's files stay there (for Perfetto's UI, or to read again). It compiles
+    outside `exclusive()` and runs inside it (`benchmarks.suite` runs jobs side by side)."""
+    fn = compiled(fn, *args)
     with tempfile.TemporaryDirectory() as scratch:
         log_dir = Path(keep or scratch)
-        with jax.profiler.trace(str(log_dir), create_perfetto_trace=True):
-            block(fn(*args))
+        with exclusive():
+            block(fn(*args))  # warm up outside the trace
+            with jax.profiler.trace(str(log_dir), create_perfetto_trace=True):
+                block(fn(*args))
         return summarize(device_kernels(read_trace(log_dir)), steps)
 
 

@@ -64,6 +64,14 @@ JOBS["throughput_ant_warp"] = [
 # Warp's physics step alone against MJX's, each graph mode, at one and ten seeds' play batch.
 JOBS["physics_step_ant"] = ["benchmarks.physics", "--envs", "ant", "--no-fidelity",
                             "--graph-modes", "auto,none"]
+# The learner steps, XLA's against the hand-written kernels: the floor of both in one process,
+# and each one's kernels from a profiler trace, at one and ten seeds.
+_PALLAS = ["actor_step_impl=pallas", "critic_step_impl=pallas"]
+JOBS["floor_learner_kernels"] = ["benchmarks.floor", "--envs", "ant", "--parts", "learner",
+                                 "--seeds", "1,10", "--variants", "default;" + " ".join(_PALLAS)]
+JOBS["trace_learner_xla"] = ["benchmarks.kernel_trace", "--envs", "ant", "--seeds", "1,10",
+                             "--steps", "100", "--top", "14"]
+JOBS["trace_learner_pallas"] = [*JOBS["trace_learner_xla"], "--set", *_PALLAS]
 # The hopper table (every algorithm, hopper, 200k counted steps, 3 seeds) in calls that fit the
 # device's 10-minute limit: one job per algorithm, alone on the card (processes sharing one GPU
 # take turns: on 2026-12-14 CEM-TD3 did 62.6k steps in 121 s alone, 98.9k in 410 s beside CEM), so

@@ -110,7 +110,7 @@ def test_every_suite_job_parses_and_names_real_fields(name):
         f.name for f in dataclasses.fields(RunOptions)}
     for key in parse_overrides(getattr(args, "set", [])):
         assert key in known, f"job {name}: unknown override {key}"
-    if module == "benchmarks.throughput":
+    if module in ("benchmarks.throughput", "benchmarks.floor"):
         from benchmarks.common import parse_variants
 
         for label, changes in parse_variants(args.variants):
