@@ -175,7 +175,7 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
         q = q_of(terms, online)  # [heads, B]
         dq = jnp.where(real, 2.0 * (q - y) / dims.batch, 0.0)  # [heads, B]
         dz2 = dq[..., None] * v3_row(online) * leaky_slope(g2)  # [heads, B, C2]
-        dq = pad_to(dq[..., None], (*dq.shape, OUT))  # [heads, B, 16]: v3's gradient, column 0
+        dq_col = pad_to(dq[..., None], (*dq.shape, OUT))  # [heads, B, 16]: dq in column 0
         dz1 = jax.vmap(lambda dz2, v2, g1: back(dz2, v2, g1, common.leaky_grad,
                                                 name="critic_dz1"))(dz2, online["v2"], g1)
         loss = jnp.mean(jnp.square(q[:, : dims.batch] - y[: dims.batch]), axis=-1).sum()
@@ -184,7 +184,7 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
         new = [dict(t) for t in (state.params, state.mu, state.nu, state.target)]
         for (w, b), (xs, dy, x_per_head) in zip(
             [("v1", "c1"), ("v2", "c2"), ("v3", "c3")],
-            [(x, dz1, False), (g1, dz2, True), (g2, dq, True)], strict=True,
+            [(x, dz1, False), (g1, dz2, True), (g2, dq_col, True)], strict=True,
         ):
             w_state, b_state = update_heads(xs, dy, bc, state, w, b, x_per_head)
             for tree, w_new, b_new in zip(new, w_state, b_state, strict=True):
