@@ -93,6 +93,10 @@ JOBS.update({f"algos_hopper_{algo}": [*_hopper_table("runs/algos"), algo]  # TD3
 # MuJoCo Warp (the same seeds; their MJX rows are the jobs above), in runs of their own.
 JOBS.update({f"algos_hopper_{algo}_warp": [*_hopper_table("runs/algos_warp", "physics=warp"), algo]
              for algo in ("cem_td3", "cem")})
+# The learning check of `matmul_precision=float32` (exact float32 matmuls, the reference's
+# PyTorch) against the default's TF32: CEM-TD3's row of the hopper table, in runs of its own.
+JOBS["algos_hopper_cem_td3_fp32"] = [
+    *_hopper_table("runs/algos_fp32", "matmul_precision=float32"), "cem_td3"]
 
 
 def make_parser() -> argparse.ArgumentParser:
