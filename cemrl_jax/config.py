@@ -99,13 +99,14 @@ class Config:
     layer_norm: bool = False  # LayerNorm after each hidden linear layer (actor and critic)
     # Matmuls of every network: default = JAX's choice (TF32 tensor cores on NVIDIA Ampere and
     # newer, H100/H200 included; exact float32 on CPU) | float32 = exact float32 everywhere, as
-    # the reference's PyTorch (TF32 matmuls off by default since PyTorch 1.12).
+    # the reference's PyTorch (TF32 matmuls off by default since PyTorch 1.12). The two learn the
+    # same on hopper (CEM-TD3, 200k steps, H200: benchmarks/RESULTS.md 2026-12-25 (f)).
     matmul_precision: str = "default"
     # The steps of CEM-RL's actor and critic blocks: xla (JAX's autodiff and optax's Adam) |
     # pallas (the same maths as a few hand-written kernels, cemrl_jax/kernels/: float32 rounding
     # apart; the paper's networks only: 2 hidden layers each, a tanh actor, no layer norm; the
-    # critic's with flat_optimizer=false; on a CPU they run in Pallas' interpreter; not faster
-    # than xla on an H200 yet, benchmarks/RESULTS.md 2026-12-25 (e))
+    # critic's with flat_optimizer=false; on a CPU they run in Pallas' interpreter; on an H200
+    # faster than xla at one seed, slower at ten: benchmarks/RESULTS.md 2026-12-25 (f))
     actor_step_impl: str = "xla"
     critic_step_impl: str = "xla"  # the same choice for the critic blocks' steps
     # Triton's options for the pallas steps' kernels on a GPU (the same results whatever they are)
