@@ -10,14 +10,13 @@ training, so 2 saves about a compile per algorithm. `--parallel` starts all at o
 generation) and is reported at the steps it reached.
 
 `--resume` continues, instead of starting again, every run that `--runs` already holds with a
-checkpoint (one that a deadline stopped): a budget too long for one call of the GPU machine (10
-minutes; TD3 on hopper needs ~13 for 200k steps) finishes over two calls on the same warm
-machine, as long as `--runs` lies where files stay between calls (an ignored path such as
-`runs/`, not a carried one). A run saved with other settings (env, algo, seeds, budget,
-`--set`) is refused, not continued. Training seconds add up over the calls (the runner keeps the
-wall-clock of earlier calls); compile seconds are summed over the calls.
+checkpoint (one that a deadline stopped): a budget too long for one job's time limit (TD3 on
+hopper needs ~13 minutes for 200k steps on one GPU) finishes over two invocations, as long as
+`--runs` persists between them. A run saved with other settings (env, algo, seeds, budget,
+`--set`) is refused, not continued. Training seconds add up over the invocations (the runner
+keeps the wall-clock of earlier ones); compile seconds are summed over them.
 
-    python -m benchmarks.algorithms --env hopper --seeds 3 --total-steps 200000 --out out/algos
+    python -m benchmarks.algorithms --env hopper --seeds 3 --total-steps 200000 --runs out/algos
 
 The table: counted steps reached (mean over seeds), final mean-actor return (mean and std over
 seeds: each seed's last evaluation), compile seconds, training seconds, and whether it finished.

@@ -3,8 +3,9 @@
 One paper-faithful generation on a 1000-step task is ~1000 sequential env steps (the population
 and the mean actor's evaluation episodes batched), actor_steps ~ 10,000 sequential critic steps
 and 10,000 sequential steps of the vmapped learners' actor updates. Each of those pieces is timed
-here alone, inside a `lax.scan`/`fori_loop` exactly as train.py runs it; the floor of a generation
-is their sum. `throughput.py` shows each measured phase as a multiple of this floor.
+here alone, inside a `lax.scan`/`fori_loop` exactly as training runs it (`core.fori_loop`,
+`algos/gradient_schedule.py`); the floor of a generation is their sum. `throughput.py` shows
+each measured phase as a multiple of this floor.
 
 `--seeds N` measures every piece N seeds wide, as `jax.vmap(train)` runs it: the env step at batch
 N * (pop_size + num_eval_episodes), N critics per critic step, N * num_learners actors per actor

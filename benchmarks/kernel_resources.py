@@ -9,7 +9,7 @@ brings its own `ptxas`), and prints what each kernel uses per thread and per pro
     python -m benchmarks.kernel_resources --cc 80 --set kernel_warps=8   # another card, more warps
 
 A kernel that spills registers or needs more shared memory than the card has (227 KiB on an
-H100) will be slow or fail on it; this finds out before any device time is spent. The
+H100) will be slow or fail on it; this finds out before anything runs on a GPU. The
 `triton` package compiles the IR on its own (the same dialect as jaxlib's Triton, not the same
 build), so the numbers are its compiler's: a check, not the card's binary.
 """

@@ -21,7 +21,7 @@ halfcheetah, walker2d: `solver_ls_iterations=10`); a `--set` of the same key win
     python -m benchmarks.reproduce --report                           # REPRODUCTION.md + figures
     python -m benchmarks.reproduce --algos cem_td3 --envs ant --seeds 5 --first-seed 5  # a part
 
-A cell whose ten seeds do not fit one machine's hold runs in parts of disjoint seeds
+A cell whose ten seeds do not fit one job's time limit runs in parts of disjoint seeds
 (`--first-seed`: its run and results are named `<env>-<run>-s<first seed>`); the report merges
 the parts of a cell, which must share their settings and budget.
 
@@ -744,7 +744,7 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--first-seed", type=int, default=0,
                         help="the seeds are first-seed .. first-seed + seeds - 1: a part of a "
-                             "cell, run where the whole does not fit one machine's hold; the "
+                             "cell, run where the whole does not fit one job's time limit; the "
                              "report merges a cell's parts (disjoint seeds, the same settings)")
     parser.add_argument("--total-steps", type=int, default=1_000_000)
     parser.add_argument("--set", nargs="*", default=[], help="more key=value for every run")

@@ -72,14 +72,14 @@ JOBS["floor_learner_kernels"] = ["benchmarks.floor", "--envs", "ant", "--parts",
 JOBS["trace_learner_xla"] = ["benchmarks.kernel_trace", "--envs", "ant", "--seeds", "1,10",
                              "--steps", "100", "--top", "14"]
 JOBS["trace_learner_pallas"] = [*JOBS["trace_learner_xla"], "--set", *_PALLAS]
-# The hopper table (every algorithm, hopper, 200k counted steps, 3 seeds) in calls that fit the
-# device's 10-minute limit: one job per algorithm, alone on the card (processes sharing one GPU
+# The hopper table (every algorithm, hopper, 200k counted steps, 3 seeds) in invocations of under
+# 10 minutes each: one job per algorithm, alone on the card (processes sharing one GPU
 # take turns: on 2026-12-14 CEM-TD3 did 62.6k steps in 121 s alone, 98.9k in 410 s beside CEM), so
 # each row's wall-clock is its own. Each job stops its run at 500 s and reports the steps reached.
-# `--resume` with runs under ./runs (git-ignored: kept between calls on a warm device machine,
-# when the command runs from the repository root): calling a job again continues its run. The
-# compilation cache lies there too, so a resumed run loads its programs instead of compiling again
-# (the first call's compile_s is a real compile; the JSON sums compile_s over calls).
+# `--resume` with runs under ./runs (git-ignored, relative to the repository root): running a job
+# again on the same machine continues its run. The compilation cache lies there too, so a resumed
+# run loads its programs instead of compiling again (the first invocation's compile_s is a real
+# compile; the JSON sums compile_s over invocations).
 def _hopper_table(runs: str, *settings: str) -> list[str]:
     return ["benchmarks.algorithms", "--env", "hopper", "--seeds", "3", "--total-steps", "200000",
             "--max-parallel", "1", "--deadline", "500", "--runs", runs, "--resume", "--set",

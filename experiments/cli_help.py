@@ -25,7 +25,8 @@ python -m experiments.run [key=value ...]: train CEM-RL (CEM-TD3 on Brax ant by 
 FOOTER = """\
 Each key above can be given as key=value (lists as 'actor_hidden=[64,64]'); env= and algo= pick a
 preset, whose values the keys given next to it override. A run writes config.yaml, metrics.csv,
-tb/, checkpoints/, policy/ and run.log into its directory (runs/<env>/<algo>/<time>-seed<k>, or
+tb/, checkpoints/, policy/ and run.log into its directory (runs/<env>/<algo>/<time>-seed<k>,
+-seed<k>-<k+n-1> for num_seeds=n, runs/sweeps/<time>/<job>-<env>-<algo>-seed... in a sweep, or
 hydra.run.dir=<dir>). Exit status: 0 done, 2 refused before anything ran, 3 non-finite values,
 4 a file or folder could not be written, 5 stopped at once by a second Ctrl-C, 128+signal stopped
 after a checkpoint (130 Ctrl-C, 143 SIGTERM).
@@ -68,6 +69,24 @@ def _fmt(value) -> str:
     return str(value)
 
 
+def _default(field: dataclasses.Field, values: dict) -> str:
+    """The composed default of `field`; a key that an algorithm sets (null in the composed
+    config) shows the default algorithm's value and every other algorithm's own, e.g.
+    `[400,300]; erl: [128,128]`."""
+    from cemrl_jax import algos
+    from cemrl_jax.config import Config
+
+    value = values.get(field.name, field.default)
+    own = {n: algos.defaults(n)[field.name] for n in algos.names()
+           if field.name in algos.defaults(n)}
+    if value is not None or not own:
+        return _fmt(value)
+    algo = values.get("algo", Config.algo)
+    value = getattr(Config(algo=algo), field.name)
+    others = [f"{n}: {_fmt(v)}" for n, v in own.items() if n != algo and v != value]
+    return "; ".join([_fmt(value), *others])
+
+
 def help_text() -> str:
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
@@ -92,7 +111,7 @@ def help_text() -> str:
         out += ["", f"== {title}: key (default) meaning =="]
         comments = field_comments(cls)
         for field in dataclasses.fields(cls):
-            default = _fmt(values.get(field.name, field.default))
+            default = _default(field, values)
             meaning = comments.get(field.name) or ""
             out.append(f"  {field.name:<{width}}  ({default}) {meaning}".rstrip())
     out += [

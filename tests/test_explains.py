@@ -106,6 +106,10 @@ def test_help_gives_every_key_its_default_and_meaning(capsys):
     assert "budget of counted env steps" in lines["total_steps"].group(3)
     assert lines["episode_length"].group(2) == "1000"  # ant's preset
     assert lines["keep_checkpoints"].group(2) == "3"
+    # a key that an algorithm sets: the default algorithm's value, then the others' own
+    assert lines["actor_hidden"].group(2) == "[400,300]; erl: [128,128]"
+    assert lines["tau"].group(2) == "0.005; erl: 0.001"
+    assert lines["wandb_entity"].group(2) == "null"
     assert "below" not in out and "Each key above" in out
 
 
