@@ -714,18 +714,18 @@ def figure_runs(results: dict, group: str) -> dict:
 def write_report(args) -> Path:
     folder = Path(args.results)
     results = load_results(folder)
-    drawn: dict[str, list[str]] = {}
-    if not args.no_figures:
-        from experiments import plot
+    drawn: dict[str, list[str]] = {}  # a FIGURE_GROUPS folder -> its figures, relative paths
+    here = Path(args.report).resolve().parent
+    for group in FIGURE_GROUPS:
+        run_dirs = curve_dirs(folder, figure_runs(results, group))
+        if not run_dirs:
+            continue
+        fig_dir = folder / "figures" / group
+        if not args.no_figures:
+            from experiments import plot
 
-        here = Path(args.report).resolve().parent
-        for group in FIGURE_GROUPS:
-            run_dirs = curve_dirs(folder, figure_runs(results, group))
-            if not run_dirs:
-                continue
-            fig_dir = folder / "figures" / group
             plot.main([*run_dirs, "--out", str(fig_dir), "--by", "algo"])
-            drawn[group] = [os.path.relpath(p, here) for p in sorted(fig_dir.glob("*.png"))]
+        drawn[group] = [os.path.relpath(p, here) for p in sorted(fig_dir.glob("*.png"))]
     path = Path(args.report)
     main_figures = drawn.pop("", [])
     path.write_text(report(results, main_figures, drawn))
@@ -755,7 +755,8 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--results", default="benchmarks/results/reproduce")
     parser.add_argument("--report", nargs="?", const="REPRODUCTION.md", default=None,
                         help="write the report (default REPRODUCTION.md) instead of running")
-    parser.add_argument("--no-figures", action="store_true")
+    parser.add_argument("--no-figures", action="store_true",
+                        help="with --report: link the figures already drawn, draw none")
     return parser
 
 

@@ -47,7 +47,7 @@ def test_a_plan_runs_collects_and_then_skips_what_is_done(tmp_path, capsys):
     ablation = json.loads((tmp_path / "results" / "toy_terminating-cem+im.json").read_text())
     assert ablation["algo"] == "cem" and ablation["variant"] == "im" and ablation["done"]
 
-    # A part of the cell, seed 2 in a run of its own (where ten seeds do not fit one hold).
+    # A part of the cell, seed 2 in a run of its own (where ten seeds do not fit one job).
     part_args = [*args[:5], "1", *args[6:], "--first-seed", "2"]
     reproduce.main(part_args)
     part = json.loads((tmp_path / "results" / "toy_terminating-cem-s2.json").read_text())
@@ -80,7 +80,13 @@ def test_a_plan_runs_collects_and_then_skips_what_is_done(tmp_path, capsys):
     reproduce.main(["--results", str(tmp_path / "results"), "--report", str(report)])
     text = report.read_text()
     assert "(results/figures/toy_terminating.png)" in text
-    assert (tmp_path / "results" / "figures" / "toy_terminating.png").stat().st_size > 1000
+    figure = tmp_path / "results" / "figures" / "toy_terminating.png"
+    assert figure.stat().st_size > 1000
+    # --no-figures draws nothing and links the figures already drawn: the same report.
+    drawn_at = figure.stat().st_mtime_ns
+    reproduce.main(["--results", str(tmp_path / "results"), "--report", str(report),
+                    "--no-figures"])
+    assert report.read_text() == text and figure.stat().st_mtime_ns == drawn_at
     row = next(line for line in text.splitlines() if line.startswith("| toy_terminating | CEM |"))
     assert "| 3 (2 runs) | CPU |" in row and "episode_length=" in row
     assert reproduce.curve_dirs(tmp_path / "results", {("toy_terminating", "cem"): merged}) == [
