@@ -310,47 +310,90 @@ def test_a_population_over_devices_refuses_the_kernels():
     distributed.check_population_devices(2, Config(env="toy"), available=2)
 
 
-def test_at_the_papers_sizes_both_steps_take_td3s_gradients():
-    """400-300 networks, batch 100, ant's obs 27 and action 8: every layer is 8 programs of rows
-    by 8 of columns, summing over 8 chunks, where the small tests above fit one chunk. One step
-    each from td3's states: Adam's first moments (0.1 x the gradient) within float32 rounding
-    of `td3`'s, element by element. (The parameters themselves are not: after one step Adam
-    moves each by ~lr g / (|g| + eps), which for the few |g| near eps rounds differently.)"""
-    dims, config, learners, critic_params = _ant_sized()
-    config = config.replace(matmul_precision="float32")
-    actor, critic = make_actor(config, 8), make_critic(config)
-    actor_params = jax.tree.map(lambda x: x[0], learners)
-    td3 = make_td3(config, actor, critic)
-    keys = jax.random.split(jax.random.key(4), 5)
-    batch = Transition(
-        jax.random.normal(keys[0], (100, 27)),
-        jax.random.uniform(keys[1], (100, 8), minval=-1, maxval=1),
-        jax.random.normal(keys[2], (100,)),
-        jax.random.normal(keys[3], (100, 27)),
-        (jax.random.uniform(keys[4], (100,)) < 0.1).astype(jnp.float32),
+def _random_batch(key, batch: int, obs: int, action: int) -> Transition:
+    keys = jax.random.split(key, 5)
+    return Transition(
+        jax.random.normal(keys[0], (batch, obs)),
+        jax.random.uniform(keys[1], (batch, action), minval=-1, maxval=1),
+        jax.random.normal(keys[2], (batch,)),
+        jax.random.normal(keys[3], (batch, obs)),
+        (jax.random.uniform(keys[4], (batch,)) < 0.1).astype(jnp.float32),
     )
-    noise = td3.target_noise(jax.random.key(5), 100)
-    kwargs = dict(max_action=1.0, precision=EXACT, backend=BACKEND)
+
+
+def _one_step_each(config, dims, actor_params, critic_params, backend=BACKEND):
+    """One critic step and one actor step from td3's fresh states, td3's and the kernels':
+    [(td3's Adam first moments, the kernels', unpadded)] for the critic and the actor, and
+    [(td3's loss, the kernels')] for both."""
+    actor, critic = make_actor(config, dims.action), make_critic(config)
+    td3 = make_td3(config, actor, critic)
+    batch = _random_batch(jax.random.key(4), dims.batch, dims.obs, dims.action)
+    noise = td3.target_noise(jax.random.key(5), dims.batch)
+    kwargs = dict(max_action=1.0, precision=EXACT, backend=backend)
     critic_step_fn = critic_step.make_critic_step(dims, config, **kwargs)
     actor_step_fn = actor_step.make_actor_step(dims, lr=config.actor_lr, **kwargs)
     start = td3.init_critic(critic_params)
 
     def both(start, actor_params):
-        xla_critic, _ = td3.update_critic_with_noise(noise, start, actor_params, batch)
-        padded, _ = critic_step_fn(critic_step.to_padded(dims, start),
-                                   actor_step.pad_actor(dims, actor_params), batch, noise)
-        xla_actor, _ = td3.update_actor(td3.init_actor(actor_params), critic_params, batch)
-        pallas_actor, _ = actor_step_fn(actor_step.init_padded(dims, actor_params),
-                                        actor_step.critic_head(dims, critic_params), batch.obs)
-        return (xla_critic.opt_state[0].mu, critic_step.unpad_critic(dims, padded.mu),
-                xla_actor.opt_state[0].mu, actor_step.unpad_actor(dims, pallas_actor.mu))
+        xla_critic, xla_critic_loss = td3.update_critic_with_noise(noise, start, actor_params,
+                                                                   batch)
+        padded, critic_loss = critic_step_fn(critic_step.to_padded(dims, start),
+                                             actor_step.pad_actor(dims, actor_params), batch,
+                                             noise)
+        xla_actor, xla_actor_loss = td3.update_actor(td3.init_actor(actor_params),
+                                                     critic_params, batch)
+        pallas_actor, actor_loss = actor_step_fn(actor_step.init_padded(dims, actor_params),
+                                                 actor_step.critic_head(dims, critic_params),
+                                                 batch.obs)
+        mus = [(xla_critic.opt_state[0].mu, critic_step.unpad_critic(dims, padded.mu)),
+               (xla_actor.opt_state[0].mu, actor_step.unpad_actor(dims, pallas_actor.mu))]
+        return mus, [(xla_critic_loss, critic_loss), (xla_actor_loss, actor_loss)]
 
-    critic_want, critic_got, actor_want, actor_got = jax.jit(both)(start, actor_params)
-    for want, got in ((critic_want, critic_got), (actor_want, actor_got)):
+    return jax.jit(both)(start, actor_params)
+
+
+def _assert_mus_match(mus, atol_of_scale: float):
+    for want, got in mus:
         assert jax.tree.structure(want) == jax.tree.structure(got)
         for (path, w), g in zip(jax.tree_util.tree_leaves_with_path(want), jax.tree.leaves(got),
                                 strict=True):
             scale = float(np.abs(np.asarray(w)).max())
             assert scale > 0, jax.tree_util.keystr(path)
-            np.testing.assert_allclose(g, w, rtol=0, atol=1e-5 * scale,
+            np.testing.assert_allclose(g, w, rtol=0, atol=atol_of_scale * scale,
                                        err_msg=jax.tree_util.keystr(path))
+
+
+def test_at_the_papers_sizes_both_steps_take_td3s_gradients():
+    """400-300 networks, batch 100, ant's obs 27 and action 8: every layer is 8 programs of rows
+    by 8 of columns, summing over 8 chunks, where the small tests above fit one chunk. One step
+    each from td3's states: Adam's first moments (0.1 x the gradient) within float32 rounding
+    of `td3`'s, element by element, and the losses. (The parameters themselves are not: after
+    one step Adam moves each by ~lr g / (|g| + eps), which for the few |g| near eps rounds
+    differently.)"""
+    dims, config, learners, critic_params = _ant_sized()
+    config = config.replace(matmul_precision="float32")
+    actor_params = jax.tree.map(lambda x: x[0], learners)
+    mus, losses = _one_step_each(config, dims, actor_params, critic_params)
+    _assert_mus_match(mus, 1e-5)
+    for want, got in losses:
+        np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
+@pytest.mark.parametrize("obs, action, batch, rows", [
+    (70, 17, 37, 16),  # obs over 2 chunks, action padded to 32, a batch of 3 row programs
+    (130, 70, 20, 64),  # action padded to 128: the critic's action rows span 2 programs
+    (5, 3, 450, 16),  # a batch of 512 padded rows: the layer kernel sums 4 chunks of 128
+])
+def test_at_odd_sizes_and_large_batches_both_steps_take_td3s_gradients(obs, action, batch, rows):
+    """Tiny hidden layers, but inputs, actions and batches that the other tests keep narrow:
+    one step each, Adam's first moments and the losses within float32 rounding of td3's."""
+    config = CONFIG.replace(batch_size=batch)
+    dims = Dims.of(config, obs, action)
+    actor, critic = make_actor(config, action), make_critic(config)
+    actor_params = actor.init(jax.random.key(0), jnp.zeros((1, obs)))
+    critic_params = critic.init(jax.random.key(1), jnp.zeros((1, obs)), jnp.zeros((1, action)))
+    mus, losses = _one_step_each(config, dims, actor_params, critic_params,
+                                 BACKEND._replace(rows=rows))
+    _assert_mus_match(mus, 1e-5)
+    for want, got in losses:
+        np.testing.assert_allclose(got, want, rtol=1e-5)

@@ -32,6 +32,10 @@ from jax.experimental import pallas as pl
 
 MIN_ROWS = 16  # Triton's smallest dot: the least batch rows of a program's tile
 COLS = 64  # columns of one chunk of a hidden layer, and the side of a layer-kernel tile
+# Batch rows one dot of the layer kernel sums over: a larger batch is summed in chunks of this
+# many (at 256 rows in one dot, sm_90 spills registers; at 512 it needs 256 KiB of shared
+# memory: `benchmarks.kernel_resources --set batch_size=...`).
+UPDATE_ROWS = 128
 LEAK = 0.01  # the critic's leaky-ReLU slope (networks.MLP)
 
 
@@ -140,8 +144,10 @@ def leaky(z):  # the critic's activation, as networks.MLP applies it
     return jax.nn.leaky_relu(z, LEAK)
 
 
-def leaky_slope(z):  # also right for leaky(z) in place of z: it has z's sign
-    return jnp.where(z > 0, 1.0, LEAK)
+def leaky_slope(z):
+    """d leaky(z) / dz as JAX's autodiff takes it (slope 1 at z = 0). Also right for leaky(z)
+    in place of z, which has z's sign (but for a z so small that LEAK z rounds to -0)."""
+    return jnp.where(z >= 0, 1.0, LEAK)
 
 
 def chunk(j, size: int = COLS):
@@ -153,7 +159,8 @@ def k_sum(dot, a, b, k: int, init):
     """sum over chunks ks of `k` (COLS wide, or all of k if narrower) of dot(a(ks), b(ks)).
 
     `a`, `b` load a chunk's tiles from refs, so no operand wider than COLS lives in registers
-    (Triton keeps a dot's operands there whole): every kernel's matmuls go this way.
+    (Triton keeps a dot's operands there whole): the forward and backward kernels' matmuls go
+    this way (the layer kernel sums over the batch UPDATE_ROWS rows at a time).
     """
     size = min(COLS, k)
     return lax.fori_loop(0, k // size, lambda i, acc: acc + dot(a(chunk(i, size)),
@@ -169,10 +176,8 @@ def batch_mask(batch: int, rows: int):
 # --- the forward and backward layer kernels ---------------------------------------------------
 
 
-def row_spec(rows: int, width: int | None = None) -> pl.BlockSpec:
-    """Row block i of a [B] or [B, width] array (grid (i, ...))."""
-    if width is None:
-        return pl.BlockSpec((rows,), lambda i, *_: (i,))
+def row_spec(rows: int, width: int) -> pl.BlockSpec:
+    """Row block i of a [B, width] array (grid (i, ...))."""
     return pl.BlockSpec((rows, width), lambda i, *_: (i, 0))
 
 
@@ -334,15 +339,35 @@ def bias_correction(adam: AdamConst, count):
     return jnp.stack([1.0 - adam.b1**t, 1.0 - adam.b2**t])
 
 
+def _weight_grad(x, dy, precision):  # x [rows, tile_rows], dy [rows, tile_cols]: x^T dy
+    return lax.dot_general(x, dy, (((0,), (0,)), ((), ())), precision=precision,
+                           preferred_element_type=jnp.float32)
+
+
 def _layer_kernel(*refs, adam: AdamConst, precision, tau):
+    # refs: x [B, tile_rows], dy [B, tile_cols], bc [2], then the weight's n tiles [tile_rows,
+    # tile_cols] and the bias's n [1, tile_cols], then the same 2n as outputs
     n = 4 if tau is not None else 3  # per tensor: param, mu, nu (, target)
     x, dy, bc_ref, *rest = refs
     w_in, b_in = rest[:n], rest[n : 2 * n]
     w_out, b_out = rest[2 * n : 3 * n], rest[3 * n :]
     bc = (bc_ref[0], bc_ref[1])
-    dy_ = dy[...]  # [B, tile_cols]
-    g = lax.dot_general(x[...], dy_, (((0,), (0,)), ((), ())), precision=precision,
-                        preferred_element_type=jnp.float32)  # [tile_rows, tile_cols]
+    batch = x.shape[0]
+    if batch <= UPDATE_ROWS:  # one dot over the batch; the bias gradient where it is used
+        dy_ = dy[...]
+        g = _weight_grad(x[...], dy_, precision)  # [tile_rows, tile_cols]
+        g_bias = None
+    else:  # B is a power of two: whole chunks of UPDATE_ROWS rows, both gradients summed
+
+        def add_chunk(i, acc):
+            rows = chunk(i, UPDATE_ROWS)
+            dy_rows = dy[rows, :]
+            return (acc[0] + _weight_grad(x[rows, :], dy_rows, precision),
+                    acc[1] + jnp.sum(dy_rows, axis=0, keepdims=True))
+
+        zeros = (jnp.zeros((x.shape[1], dy.shape[1]), jnp.float32),
+                 jnp.zeros((1, dy.shape[1]), jnp.float32))
+        g, g_bias = lax.fori_loop(0, batch // UPDATE_ROWS, add_chunk, zeros)
 
     def update(grad, ins, outs):
         p, m, v = adam_update(adam, grad, ins[0][...], ins[1][...], ins[2][...], bc)
@@ -354,7 +379,8 @@ def _layer_kernel(*refs, adam: AdamConst, precision, tau):
 
     @pl.when(pl.program_id(0) == 0)
     def _bias():
-        update(jnp.sum(dy_, axis=0, keepdims=True), b_in, b_out)
+        grad = jnp.sum(dy_, axis=0, keepdims=True) if g_bias is None else g_bias  # [1, tile_cols]
+        update(grad, b_in, b_out)
 
 
 def make_layer_update(adam: AdamConst, precision, backend: Backend, tau: float | None = None):
