@@ -35,7 +35,7 @@ def capture_triton_ir(config: Config, obs: int, action: int) -> list[tuple[str, 
     """(kernel name, Triton IR text) of every kernel of one actor and one critic step."""
     from jax._src.pallas.triton import pallas_call_registration as registration
 
-    from cemrl_jax.kernels import actor_step, critic_step
+    from cemrl_jax.kernels import actor_step, critic_step, layouts
     from cemrl_jax.kernels.common import Backend, Dims
     from cemrl_jax.networks import make_actor, make_critic, matmul_precision
     from cemrl_jax.replay import Transition
@@ -60,7 +60,7 @@ def capture_triton_ir(config: Config, obs: int, action: int) -> list[tuple[str, 
         return a_step(actor_step.init_padded(dims, params), head, batch.obs)
 
     def critic_fn(state):
-        padded_actor = actor_step.pad_actor(dims, actor_params)
+        padded_actor = layouts.pad_actor(dims, actor_params)
         return c_step(critic_step.to_padded(dims, state), padded_actor, batch, batch.action)
 
     captured = []

@@ -16,7 +16,7 @@ import pytest
 from conftest import compile_fast, tiny_config
 
 from cemrl_jax.config import Config
-from cemrl_jax.kernels import actor_step, critic_step
+from cemrl_jax.kernels import actor_step, critic_step, layouts
 from cemrl_jax.kernels.common import Backend, Dims
 from cemrl_jax.networks import make_actor, make_critic, matmul_precision
 from cemrl_jax.replay import Transition
@@ -70,7 +70,7 @@ def _pallas_steps(config, actor_params, critic_params, obs, backend=BACKEND):
     for batch_obs in obs:
         state, loss = step(state, head, batch_obs)
         losses.append(loss)
-    return state, actor_step.unpad_actor(dims, state.params), jnp.stack(losses)
+    return state, layouts.unpad_actor(dims, state.params), jnp.stack(losses)
 
 
 @pytest.mark.parametrize("rows", [16, 32])  # two programs of 16 rows, or one of the whole batch
@@ -232,7 +232,7 @@ def test_the_pallas_critic_step_is_td3_update_critic(algo):
 
     def pallas(state):
         padded, losses = critic_step.to_padded(dims, state), []
-        actor_padded = actor_step.pad_actor(dims, actor_params)
+        actor_padded = layouts.pad_actor(dims, actor_params)
         for batch, noise in zip(batches, noises, strict=True):
             padded, loss = step(padded, actor_padded, batch, noise)
             losses.append(loss)
@@ -338,15 +338,15 @@ def _one_step_each(config, dims, actor_params, critic_params, backend=BACKEND):
         xla_critic, xla_critic_loss = td3.update_critic_with_noise(noise, start, actor_params,
                                                                    batch)
         padded, critic_loss = critic_step_fn(critic_step.to_padded(dims, start),
-                                             actor_step.pad_actor(dims, actor_params), batch,
+                                             layouts.pad_actor(dims, actor_params), batch,
                                              noise)
         xla_actor, xla_actor_loss = td3.update_actor(td3.init_actor(actor_params),
                                                      critic_params, batch)
         pallas_actor, actor_loss = actor_step_fn(actor_step.init_padded(dims, actor_params),
                                                  actor_step.critic_head(dims, critic_params),
                                                  batch.obs)
-        mus = [(xla_critic.opt_state[0].mu, critic_step.unpad_critic(dims, padded.mu)),
-               (xla_actor.opt_state[0].mu, actor_step.unpad_actor(dims, pallas_actor.mu))]
+        mus = [(xla_critic.opt_state[0].mu, layouts.unpad_critic(dims, padded.mu)),
+               (xla_actor.opt_state[0].mu, layouts.unpad_actor(dims, pallas_actor.mu))]
         return mus, [(xla_critic_loss, critic_loss), (xla_actor_loss, actor_loss)]
 
     return jax.jit(both)(start, actor_params)

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 
 from cemrl_jax.kernels import common
 from cemrl_jax.kernels.common import Dims, leaky, leaky_slope, pad_to
+from cemrl_jax.kernels.layouts import pad_actor, pad_critic, unpad_actor
 
 
 class PaddedActor(NamedTuple):
@@ -37,30 +38,6 @@ class PaddedActor(NamedTuple):
     count: jax.Array  # [] int32 steps taken
 
 
-def pad_actor(dims: Dims, actor_params) -> dict:
-    p = dims.padded
-    shapes = [(p["O"], p["H1"]), (p["H1"], p["H2"]), (p["H2"], p["A"])]
-    out = {}
-    for i, shape in enumerate(shapes):
-        layer = common.dense(actor_params, "MLP_0", i)
-        out[f"w{i + 1}"] = pad_to(layer["kernel"], shape)
-        out[f"b{i + 1}"] = pad_to(layer["bias"][None], (1, shape[1]))
-    return out
-
-
-def unpad_actor(dims: Dims, padded: dict) -> dict:
-    """The inverse of `pad_actor`: Flax actor params."""
-    sizes = [dims.obs, *dims.actor_hidden, dims.action]
-    layers = {
-        f"TorchDense_{i}": {
-            "kernel": padded[f"w{i + 1}"][: sizes[i], : sizes[i + 1]],
-            "bias": padded[f"b{i + 1}"][0, : sizes[i + 1]],
-        }
-        for i in range(3)
-    }
-    return {"params": {"MLP_0": layers}}
-
-
 def init_padded(dims: Dims, actor_params) -> PaddedActor:
     params = pad_actor(dims, actor_params)
     zeros = jax.tree.map(jnp.zeros_like, params)
@@ -68,10 +45,8 @@ def init_padded(dims: Dims, actor_params) -> PaddedActor:
 
 
 def critic_head(dims: Dims, critic_params) -> dict:
-    """Critic head 1 for an actor block (fixed over it): `critic_step.pad_critic`'s layers of
-    the first head, with its output layer's real column as a row, v3_row [1, C2]."""
-    from cemrl_jax.kernels.critic_step import pad_critic
-
+    """Critic head 1 for an actor block (fixed over it): `layouts.pad_critic`'s layers of the
+    first head, with its output layer's real column as a row, v3_row [1, C2]."""
     head = jax.tree.map(lambda x: x[0], pad_critic(dims, critic_params))
     return {**head, "v3_row": head["v3"][:, 0][None]}
 
@@ -84,10 +59,9 @@ def make_actor_step(dims: Dims, *, lr: float, max_action: float, precision,
     layer_update = common.make_layer_update(adam, precision, backend)
     layer = functools.partial(common.forward, backend=backend, precision=precision)
     back = functools.partial(common.backward, backend=backend, precision=precision)
-    rows = backend.rows_for_batch(p["B"])
 
     def dz2_and_q(z2, v3_col):  # [rows, cols]: dL/dz2, and the tile's terms of q
-        real = common.batch_mask(dims.batch, rows)
+        real = common.batch_mask(dims.batch, z2.shape[0])  # the tile's rows that are real
         return (jnp.where(real, -v3_col / dims.batch, 0.0) * leaky_slope(z2),
                 jnp.where(real, leaky(z2) * v3_col, 0.0))
 
