@@ -80,7 +80,8 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
     back = functools.partial(common.backward, backend=backend, precision=precision)
 
     def heads(x, w, b, act, name: str, x_per_head: bool = False, col_rows=(), n_out=1):
-        """Every head's layer in one launch: w, b and `col_rows` [heads, 1, N] per head."""
+        """Every head's layer in one launch: w, b and `col_rows` [heads, 1, N] per head; x
+        shared by the heads, or with `x_per_head` [heads, B, n_in], each head's own."""
         return jax.vmap(lambda x, w, b, *cols: layer(x, w, b, act, col_rows=cols, n_out=n_out,
                                                       name=name),
                         in_axes=(0 if x_per_head else None, 0, 0, *[0] * len(col_rows)))(
@@ -100,27 +101,24 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
     def q_of(terms, head):  # [heads, B]: q from a second layer's terms, g2 * v3^T
         return jnp.sum(terms, axis=-1) + head["c3"][:, :, 0]
 
-    def update_heads(x, dy, bc, state: PaddedCritic, w: str, b: str, x_per_head: bool):
+    def update_heads(x, dy, bc, state: PaddedCritic, w_key: str, b_key: str,
+                     x_per_head: bool):
+        """Every head's Adam and Polyak step of layer (w_key, b_key) in one launch: the
+        (params, mu, nu, target) tiles of its weight and of its bias."""
         def one(x, dy, w_state, b_state):
-            return layer_update(x, dy, bc, w_state, b_state, name=f"critic_adam_{w}")
+            return layer_update(x, dy, bc, w_state, b_state, name=f"critic_adam_{w_key}")
 
         trees = (state.params, state.mu, state.nu, state.target)
         return jax.vmap(one, in_axes=(0 if x_per_head else None, 0, 0, 0))(
-            x, dy, tuple(t[w] for t in trees), tuple(t[b] for t in trees)
+            x, dy, tuple(t[w_key] for t in trees), tuple(t[b_key] for t in trees)
         )
 
-    def step(state: PaddedCritic, actor: dict, batch, noise):
-        obs = pad_to(batch.obs, (p["B"], p["O"]))
-        next_obs = pad_to(batch.next_obs, (p["B"], p["O"]))
-        action = pad_to(batch.action, (p["B"], p["A"]))
-        x = pad_to(jnp.concatenate([obs, action], axis=1), (p["B"], p["X"]))
-        noise = jnp.zeros_like(action) if noise is None else pad_to(noise, (p["B"], p["A"]))
-        reward, done = pad_to(batch.reward, (p["B"],)), pad_to(batch.done, (p["B"],))
-        target, online = state.target, state.params
-        # y: the target actor's action on s', every target head on (s', a')
+    def target_q(target: dict, actor: dict, next_obs, noise):
+        """[heads, B]: every target head's Q'(s', a'), a' the target actor's action on s'."""
         h1 = layer(next_obs, actor["w1"], actor["b1"], jnp.tanh, name="critic_target_h1")
         h2 = layer(h1, actor["w2"], actor["b2"], jnp.tanh, name="critic_target_h2")
-        g1_next, _ = jax.vmap(  # every target head's first layer on (s', a'), a' in the launch
+        # every target head's first layer on (s', a') [heads, B, C1], a' (unused) in the launch
+        g1_next, _ = jax.vmap(
             lambda v1, c1: common.policy_input(next_obs, h2, actor["w3"], actor["b3"], v1, c1,
                                                target_action, backend=backend,
                                                precision=precision, tiles=(noise,),
@@ -129,12 +127,23 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
         next_terms = per_head(g1_next, target["v2"], target["c2"],
                               lambda z, v3: leaky(z) * v3, col_rows=(v3_row(target),),
                               name="critic_target_g2")  # [heads, B, C2]
+        return q_of(next_terms, target)
+
+    def step(state: PaddedCritic, actor: dict, batch, noise):
+        obs = pad_to(batch.obs, (p["B"], p["O"]))
+        next_obs = pad_to(batch.next_obs, (p["B"], p["O"]))
+        action = pad_to(batch.action, (p["B"], p["A"]))
+        x = pad_to(jnp.concatenate([obs, action], axis=1), (p["B"], p["X"]))
+        noise = jnp.zeros_like(action) if noise is None else pad_to(noise, (p["B"], p["A"]))
+        reward, done = pad_to(batch.reward, (p["B"],)), pad_to(batch.done, (p["B"],))
+        online = state.params
+        next_q = target_q(state.target, actor, next_obs, noise)  # [heads, B]
         # every head's forward pass on (s, a), y, its loss gradient and backward pass
         g1 = heads(x, online["v1"], online["c1"], leaky, name="critic_g1")  # [heads, B, C1]
         g2, terms = per_head(g1, online["v2"], online["c2"],
                              lambda z, v3: (leaky(z), leaky(z) * v3),
                              col_rows=(v3_row(online),), n_out=2, name="critic_g2")
-        y = reward + config.discount * (1.0 - done) * jnp.min(q_of(next_terms, target), axis=0)
+        y = reward + config.discount * (1.0 - done) * jnp.min(next_q, axis=0)  # [B]
         q = q_of(terms, online)  # [heads, B]
         dq = jnp.where(real, 2.0 * (q - y) / dims.batch, 0.0)  # [heads, B]
         dz2 = dq[..., None] * v3_row(online) * leaky_slope(g2)  # [heads, B, C2]
@@ -145,13 +154,13 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
         count = state.count + 1
         bc = common.bias_correction(adam, count)
         new = [dict(t) for t in (state.params, state.mu, state.nu, state.target)]
-        for (w, b), (xs, dy, x_per_head) in zip(
+        for (w_key, b_key), (xs, dy, x_per_head) in zip(
             [("v1", "c1"), ("v2", "c2"), ("v3", "c3")],
             [(x, dz1, False), (g1, dz2, True), (g2, dq_col, True)], strict=True,
         ):
-            w_state, b_state = update_heads(xs, dy, bc, state, w, b, x_per_head)
+            w_state, b_state = update_heads(xs, dy, bc, state, w_key, b_key, x_per_head)
             for tree, w_new, b_new in zip(new, w_state, b_state, strict=True):
-                tree[w], tree[b] = w_new, b_new
+                tree[w_key], tree[b_key] = w_new, b_new
         params, mu, nu, target = new
         return PaddedCritic(params, target, mu, nu, count), loss
 
