@@ -113,6 +113,44 @@ def test_padding_stays_zero_and_adam_counts_the_steps():
     assert np.abs(state.nu["w2"][: real[1], : real[2]]).max() > 0
 
 
+def test_the_critics_padding_stays_zero():
+    """Three critic steps (twin heads, a first layer of 72 -> two tiles of 64, the second
+    mostly padding): every padded row and column of the parameters, their targets and Adam's
+    moments still zero (the unpadding would drop whatever leaked there)."""
+    config = CONFIG.replace(critic_hidden=(72, 20))
+    actor, critic, actor_params, critic_params, _ = _setup(config, seed=4)
+    td3 = make_td3(config, actor, critic)
+    dims = Dims.of(config, OBS, ACTION)
+    p = dims.padded
+    step = critic_step.make_critic_step(dims, config, max_action=1.0, precision=EXACT,
+                                        backend=BACKEND)
+    batches = _critic_batches(config, seed=5)
+
+    def run(state):
+        padded = critic_step.to_padded(dims, state)
+        actor_padded = layouts.pad_actor(dims, actor_params)
+        for i, batch in enumerate(batches):
+            noise = td3.target_noise(jax.random.key(20 + i), config.batch_size)
+            padded, _ = step(padded, actor_padded, batch, noise)
+        return padded
+
+    padded = compile_fast(run, td3.init_critic(critic_params))(td3.init_critic(critic_params))
+    c1, c2 = config.critic_hidden
+    real = {  # each layer's real (rows, columns) in the padded layout
+        "v1": [np.r_[0:OBS, p["O"] : p["O"] + ACTION], np.r_[0:c1]], "c1": [[0], np.r_[0:c1]],
+        "v2": [np.r_[0:c1], np.r_[0:c2]], "c2": [[0], np.r_[0:c2]],
+        "v3": [np.r_[0:c2], [0]], "c3": [[0], [0]],
+    }
+    for field in ("params", "target", "mu", "nu"):
+        tree = getattr(padded, field)
+        for name, (rows, cols) in real.items():
+            x = np.asarray(tree[name])  # [heads, rows, columns]
+            outside = np.ones(x.shape[1:], bool)
+            outside[np.ix_(rows, cols)] = False
+            assert not x[:, outside].any(), f"{field}.{name} leaked into its padding"
+            assert np.abs(x[:, ~outside]).max() > 0, f"{field}.{name}"
+
+
 def _padded_width(dims, i):
     p = dims.padded
     return [p["O"], p["H1"], p["H2"], p["A"]][i]
