@@ -72,6 +72,12 @@ JOBS["floor_learner_kernels"] = ["benchmarks.floor", "--envs", "ant", "--parts",
 JOBS["trace_learner_xla"] = ["benchmarks.kernel_trace", "--envs", "ant", "--seeds", "1,10",
                              "--steps", "100", "--top", "14"]
 JOBS["trace_learner_pallas"] = [*JOBS["trace_learner_xla"], "--set", *_PALLAS]
+# ... and in whole generations: XLA's steps against the kernels at one seed, where their floor
+# is lower, two generations each in the shape of a 1M-step run's middle, one process.
+JOBS["throughput_ant_kernels"] = [
+    "benchmarks.throughput", "--envs", "ant", "--seeds", "1", "--generations", "2",
+    "--repeats", "1", "--no-baseline", "--no-phases", "--no-floors", "--variants",
+    "default;" + " ".join(_PALLAS)]
 # The hopper table (every algorithm, hopper, 200k counted steps, 3 seeds) in invocations of under
 # 10 minutes each: one job per algorithm, alone on the card (processes sharing one GPU
 # take turns: on 2026-12-14 CEM-TD3 did 62.6k steps in 121 s alone, 98.9k in 410 s beside CEM), so
