@@ -21,6 +21,7 @@ OUT = 16  # the padded width of a critic head's output layer
 
 
 def pad_actor(dims: Dims, actor_params) -> dict:
+    """Flax actor params -> {w1, b1, w2, b2, w3, b3}, zero-padded."""
     p = dims.padded
     shapes = [(p["O"], p["H1"]), (p["H1"], p["H2"]), (p["H2"], p["A"])]
     out = {}
