@@ -83,12 +83,11 @@ def make_actor_step(dims: Dims, *, lr: float, max_action: float, precision,
         da1 = back(da2, w["w2"], h1, common.tanh_grad, name="actor_da1")
         count = state.count + 1
         bc = common.bias_correction(adam, count)
-        new, mu, nu = dict(w), dict(state.mu), dict(state.nu)
-        for i, (x_i, dy) in enumerate([(obs, da1), (h1, da2), (h2, da3)], start=1):
-            wi, bi = f"w{i}", f"b{i}"
-            (new[wi], mu[wi], nu[wi]), (new[bi], mu[bi], nu[bi]) = layer_update(
-                x_i, dy, bc, (new[wi], mu[wi], nu[wi]), (new[bi], mu[bi], nu[bi]),
-                name=f"actor_adam_{wi}")
+        new, mu, nu = common.update_layers(
+            (w, state.mu, state.nu),
+            [("w1", "b1", obs, da1), ("w2", "b2", h1, da2), ("w3", "b3", h2, da3)],
+            lambda w_state, b_state, w_key, x, dy: layer_update(
+                x, dy, bc, w_state, b_state, name=f"actor_adam_{w_key}"))
         loss = -(jnp.sum(q_terms) / dims.batch + head["c3"][0, 0])
         return PaddedActor(new, mu, nu, count), loss
 

@@ -339,6 +339,20 @@ def bias_correction(adam: AdamConst, count):
     return jnp.stack([1.0 - adam.b1**t, 1.0 - adam.b2**t])
 
 
+def update_layers(trees: tuple[dict, ...], layers, update) -> list[dict]:
+    """One Adam step of every layer of a padded network: `trees` its (params, mu, nu[, target])
+    dicts, `layers` [(w_key, b_key, *args)], `update(w_state, b_state, w_key, *args) ->
+    (w_state, b_state)` one layer's kernel (states: the layer's tensor in each tree, in order).
+    The new trees, in `trees`' order."""
+    new = [dict(t) for t in trees]
+    for w_key, b_key, *args in layers:
+        w_state, b_state = update(tuple(t[w_key] for t in new), tuple(t[b_key] for t in new),
+                                  w_key, *args)
+        for tree, w_new, b_new in zip(new, w_state, b_state, strict=True):
+            tree[w_key], tree[b_key] = w_new, b_new
+    return new
+
+
 def _weight_grad(x, dy, precision):  # x [rows, tile_rows], dy [rows, tile_cols]: x^T dy
     return lax.dot_general(x, dy, (((0,), (0,)), ((), ())), precision=precision,
                            preferred_element_type=jnp.float32)

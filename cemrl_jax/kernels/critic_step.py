@@ -101,17 +101,14 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
     def q_of(terms, head):  # [heads, B]: q from a second layer's terms, g2 * v3^T
         return jnp.sum(terms, axis=-1) + head["c3"][:, :, 0]
 
-    def update_heads(x, dy, bc, state: PaddedCritic, w_key: str, b_key: str,
-                     x_per_head: bool):
-        """Every head's Adam and Polyak step of layer (w_key, b_key) in one launch: the
-        (params, mu, nu, target) tiles of its weight and of its bias."""
+    def update_heads(w_state, b_state, w_key: str, x, dy, bc, x_per_head: bool):
+        """Every head's Adam and Polyak step of one layer in one launch: w_state, b_state its
+        weight's and bias's (params, mu, nu, target), each [heads, ...]."""
         def one(x, dy, w_state, b_state):
             return layer_update(x, dy, bc, w_state, b_state, name=f"critic_adam_{w_key}")
 
-        trees = (state.params, state.mu, state.nu, state.target)
         return jax.vmap(one, in_axes=(0 if x_per_head else None, 0, 0, 0))(
-            x, dy, tuple(t[w_key] for t in trees), tuple(t[b_key] for t in trees)
-        )
+            x, dy, w_state, b_state)
 
     def target_q(target: dict, actor: dict, next_obs, noise):
         """[heads, B]: every target head's Q'(s', a'), a' the target actor's action on s'."""
@@ -153,15 +150,11 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
         loss = jnp.mean(jnp.square(q[:, : dims.batch] - y[: dims.batch]), axis=-1).sum()
         count = state.count + 1
         bc = common.bias_correction(adam, count)
-        new = [dict(t) for t in (state.params, state.mu, state.nu, state.target)]
-        for (w_key, b_key), (xs, dy, x_per_head) in zip(
-            [("v1", "c1"), ("v2", "c2"), ("v3", "c3")],
-            [(x, dz1, False), (g1, dz2, True), (g2, dq_col, True)], strict=True,
-        ):
-            w_state, b_state = update_heads(xs, dy, bc, state, w_key, b_key, x_per_head)
-            for tree, w_new, b_new in zip(new, w_state, b_state, strict=True):
-                tree[w_key], tree[b_key] = w_new, b_new
-        params, mu, nu, target = new
+        params, mu, nu, target = common.update_layers(
+            (state.params, state.mu, state.nu, state.target),
+            [("v1", "c1", x, dz1, bc, False), ("v2", "c2", g1, dz2, bc, True),
+             ("v3", "c3", g2, dq_col, bc, True)],
+            update_heads)
         return PaddedCritic(params, target, mu, nu, count), loss
 
     return step
