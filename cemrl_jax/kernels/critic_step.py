@@ -101,9 +101,10 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
     def q_of(terms, head):  # [heads, B]: q from a second layer's terms, g2 * v3^T
         return jnp.sum(terms, axis=-1) + head["c3"][:, :, 0]
 
-    def update_heads(w_state, b_state, w_key: str, x, dy, bc, x_per_head: bool):
+    def update_heads(w_state, b_state, w_key: str, x, dy, x_per_head: bool, *, bc):
         """Every head's Adam and Polyak step of one layer in one launch: w_state, b_state its
-        weight's and bias's (params, mu, nu, target), each [heads, ...]."""
+        weight's and bias's (params, mu, nu, target), each [heads, ...]; bc Adam's bias
+        correction."""
         def one(x, dy, w_state, b_state):
             return layer_update(x, dy, bc, w_state, b_state, name=f"critic_adam_{w_key}")
 
@@ -152,9 +153,9 @@ def make_critic_step(dims: Dims, config, *, max_action: float, precision,
         bc = common.bias_correction(adam, count)
         params, mu, nu, target = common.update_layers(
             (state.params, state.mu, state.nu, state.target),
-            [("v1", "c1", x, dz1, bc, False), ("v2", "c2", g1, dz2, bc, True),
-             ("v3", "c3", g2, dq_col, bc, True)],
-            update_heads)
+            [("v1", "c1", x, dz1, False), ("v2", "c2", g1, dz2, True),
+             ("v3", "c3", g2, dq_col, True)],
+            functools.partial(update_heads, bc=bc))
         return PaddedCritic(params, target, mu, nu, count), loss
 
     return step
