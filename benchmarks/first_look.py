@@ -27,7 +27,7 @@ from cemrl_jax import Config, make_train
 
 
 def run(config: Config, num_seeds: int) -> dict:
-    train = make_train(config)
+    train = make_train(config, num_seeds)
     keys = jax.random.split(jax.random.key(0), num_seeds)
     fn = jax.jit(jax.vmap(train))
     start = time.perf_counter()

@@ -41,6 +41,7 @@ from cemrl_jax.algos import gradient_schedule
 from cemrl_jax.envs import env_from_config, observation_size, with_warp_worlds
 from cemrl_jax.networks import make_actor, make_critic
 from cemrl_jax.td3 import make_td3
+from cemrl_jax.train import resolve
 
 
 def env_step_seconds(env, batch: int, steps: int = 200) -> float:
@@ -81,6 +82,7 @@ def learner_programs(config: Config, obs_size: int, action_size: int, steps: int
     With `num_seeds` > 1 every piece is vmapped over seeds as `jax.vmap(train)` runs it: that many
     critics (each on its own buffer) per step, and num_seeds * num_learners actors.
     """
+    config = resolve(config, num_seeds)  # `auto` learner steps as a run of num_seeds has them
     key = jax.random.key(0)
     actor, critic_net = make_actor(config, action_size), make_critic(config)
     td3 = make_td3(config, actor, critic_net)

@@ -32,7 +32,7 @@ from cemrl_jax import Config, distributed, make_trainer
 
 def generation_seconds(config: Config, num_seeds: int, num_devices: int, warm: int) -> float:
     """Median seconds of one generation of `num_seeds` seeds sharded over `num_devices`."""
-    trainer = make_trainer(config)
+    trainer = make_trainer(config, num_seeds // num_devices)
     keys = jax.random.split(jax.random.key(0), num_seeds)
     mesh = distributed.seed_mesh(num_devices)
     state = distributed.shard_seeds(jax.jit(jax.vmap(trainer.init))(keys), mesh)
@@ -45,7 +45,7 @@ def generation_seconds(config: Config, num_seeds: int, num_devices: int, warm: i
 
 def population_seconds(config: Config, num_devices: int, warm: int) -> float:
     """Median seconds of one generation of one seed, its population over `num_devices`."""
-    trainer = make_trainer(config)
+    trainer = make_trainer(config, None if num_devices > 1 else 1)
     mesh = distributed.population_mesh(num_devices)
     copies = distributed.replicated(mesh)
     state = jax.device_put(jax.jit(trainer.init)(jax.random.key(0)), copies)

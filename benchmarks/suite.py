@@ -66,18 +66,21 @@ JOBS["physics_step_ant"] = ["benchmarks.physics", "--envs", "ant", "--no-fidelit
                             "--graph-modes", "auto,none"]
 # The learner steps, XLA's against the hand-written kernels: the floor of both in one process,
 # and each one's kernels from a profiler trace, at one and ten seeds.
+_XLA = ["actor_step_impl=xla", "critic_step_impl=xla"]
 _PALLAS = ["actor_step_impl=pallas", "critic_step_impl=pallas"]
 JOBS["floor_learner_kernels"] = ["benchmarks.floor", "--envs", "ant", "--parts", "learner",
-                                 "--seeds", "1,10", "--variants", "default;" + " ".join(_PALLAS)]
+                                 "--seeds", "1,10", "--variants",
+                                 " ".join(_XLA) + ";" + " ".join(_PALLAS)]
 JOBS["trace_learner_xla"] = ["benchmarks.kernel_trace", "--envs", "ant", "--seeds", "1,10",
-                             "--steps", "100", "--top", "14"]
-JOBS["trace_learner_pallas"] = [*JOBS["trace_learner_xla"], "--set", *_PALLAS]
-# ... and in whole generations: XLA's steps against the kernels at one seed, where their floor
-# is lower, two generations each in the shape of a 1M-step run's middle, one process.
+                             "--steps", "100", "--top", "14", "--set", *_XLA]
+JOBS["trace_learner_pallas"] = [*JOBS["trace_learner_xla"][:-2], *_PALLAS]
+# ... and in whole generations at one seed, where their floor is lower: XLA's steps against the
+# default (`auto`: the kernels on an NVIDIA Hopper card), two generations each in the shape of a
+# 1M-step run's middle, one process.
 JOBS["throughput_ant_kernels"] = [
     "benchmarks.throughput", "--envs", "ant", "--seeds", "1", "--generations", "2",
     "--repeats", "1", "--no-baseline", "--no-phases", "--no-floors", "--variants",
-    "default;" + " ".join(_PALLAS)]
+    " ".join(_XLA) + ";default"]
 # The hopper table (every algorithm, hopper, 200k counted steps, 3 seeds) in invocations of under
 # 10 minutes each: one job per algorithm, alone on the card (processes sharing one GPU
 # take turns: on 2026-12-14 CEM-TD3 did 62.6k steps in 121 s alone, 98.9k in 410 s beside CEM), so

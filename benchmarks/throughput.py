@@ -57,6 +57,7 @@ from cemrl_jax.algos import cem_rl, gradient_schedule
 from cemrl_jax.envs import env_from_config, observation_size, with_warp_worlds
 from cemrl_jax.networks import make_critic
 from cemrl_jax.td3 import make_td3
+from cemrl_jax.train import resolve
 
 
 def learning_state(trainer, config: Config, key, num_seeds: int):
@@ -77,7 +78,7 @@ def learning_state(trainer, config: Config, key, num_seeds: int):
 
 
 def end_to_end(config: Config, num_seeds: int, generations: int) -> dict:
-    trainer = make_trainer(with_warp_worlds(config, num_seeds))
+    trainer = make_trainer(with_warp_worlds(config, num_seeds), num_seeds)
     full = jnp.int32(config.pop_size * config.episode_length)
 
     def step(state):
@@ -109,6 +110,7 @@ def end_to_end(config: Config, num_seeds: int, generations: int) -> dict:
 
 def phases(config: Config, repeats: int = 3, num_seeds: int = 1) -> dict:
     """Seconds of each phase of one generation, each jitted alone, vmapped over `num_seeds`."""
+    config = resolve(config, num_seeds)  # `auto` learner steps as a run of num_seeds has them
     trainer = make_trainer(with_warp_worlds(config, num_seeds))
     env, actor = trainer.env, trainer.actor
     key = jax.random.key(1)

@@ -34,8 +34,11 @@ WEIGHTS = ("log", "uniform")
 VAR_SCALES = ("reference", "paper")
 ACTIVATIONS = ("tanh", "relu")
 MATMUL_PRECISIONS = ("default", "float32")  # see Config.matmul_precision
-STEP_IMPLS = ("xla", "pallas")  # see Config.actor_step_impl, Config.critic_step_impl
+STEP_IMPLS = ("auto", "xla", "pallas")  # see Config.actor_step_impl, Config.critic_step_impl
 STEP_IMPL_FIELDS = ("actor_step_impl", "critic_step_impl")
+# Where `auto` picks pallas (`choose_step_impls`): the learner shapes it was measured faster on.
+AUTO_PALLAS_HIDDEN = (400, 300)  # actor_hidden and critic_hidden
+AUTO_PALLAS_MAX_BATCH = 128  # batch_size at most: one padded tile of rows
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -106,9 +109,11 @@ class Config:
     # pallas (the same maths as a few hand-written kernels, cemrl_jax/kernels/: float32 rounding
     # apart; the paper's networks only: 2 hidden layers each, a tanh actor, no layer norm; the
     # critic's with flat_optimizer=false; on a CPU they run in Pallas' interpreter; on an H200
-    # faster than xla at one seed, slower at ten: benchmarks/RESULTS.md 2026-12-25 (f))
-    actor_step_impl: str = "xla"
-    critic_step_impl: str = "xla"  # the same choice for the critic blocks' steps
+    # faster than xla at one seed, slower at ten: benchmarks/RESULTS.md 2026-12-25 (f)) |
+    # auto (pallas where measured faster: one seed on one NVIDIA Hopper card or newer, cem_td3 or
+    # cem_ddpg, 400-300 networks, batch_size <= 128; xla elsewhere; `choose_step_impls`)
+    actor_step_impl: str = "auto"
+    critic_step_impl: str = "auto"  # the same choice for the critic blocks' steps
     # Triton's options for the pallas steps' kernels on a GPU (the same results whatever they are)
     kernel_warps: int = 4  # Triton warps per program of the pallas steps' kernels
     kernel_stages: int = 3  # Triton stages of pipelined loads in those kernels' tile loops
@@ -388,7 +393,7 @@ def _check_values(c: Config) -> None:
     _require(c.kernel_rows in (16, 32, 64, 128, 256), f"kernel_rows={c.kernel_rows} must be one "
              "of 16, 32, 64, 128, 256")
     _require(
-        c.critic_step_impl == "xla" or not c.flat_optimizer,
+        c.critic_step_impl != "pallas" or not c.flat_optimizer,
         "critic_step_impl=pallas keeps the critic's Adam state per layer: flat_optimizer=false",
     )
     _require(len(c.actor_hidden) >= 1, "actor_hidden must have at least one layer")
@@ -423,3 +428,34 @@ def _check_values(c: Config) -> None:
     )
     _check_variants(c)
     spec.check(c)
+
+
+def choose_step_impls(config: Config, num_seeds: int | None, hopper_gpu: bool) -> Config:
+    """`config` with each `auto` step impl decided: pallas where the kernels were measured faster
+    than XLA's steps (benchmarks/RESULTS.md 2026-12-25 (f) and (g)), xla everywhere else.
+
+    Pallas needs all of: `hopper_gpu` (the run's device is an NVIDIA card of compute capability
+    9.0 or newer), `num_seeds == 1` (one seed on that device: at ten vmapped seeds XLA's steps
+    are faster; None = not known, as for seeds sharded by the caller), an algorithm whose gradient
+    blocks the kernels cover (`AlgoSpec.pallas_steps`), the shapes measured (AUTO_PALLAS_HIDDEN
+    networks, a tanh actor, no layer norm, batch_size <= AUTO_PALLAS_MAX_BATCH) and, for the
+    critic, its Adam state per layer (flat_optimizer=false). Explicit xla or pallas is kept.
+    """
+    auto = [name for name in STEP_IMPL_FIELDS if getattr(config, name) == "auto"]
+    if not auto:
+        return config
+    measured = (
+        hopper_gpu
+        and num_seeds == 1
+        and config.spec.pallas_steps
+        and tuple(config.actor_hidden) == AUTO_PALLAS_HIDDEN
+        and tuple(config.critic_hidden) == AUTO_PALLAS_HIDDEN
+        and config.actor_activation == "tanh"
+        and not config.layer_norm
+        and config.batch_size <= AUTO_PALLAS_MAX_BATCH
+    )
+    chosen = {
+        "actor_step_impl": "pallas" if measured else "xla",
+        "critic_step_impl": "pallas" if measured and not config.flat_optimizer else "xla",
+    }
+    return config.replace(**{name: chosen[name] for name in auto})

@@ -218,11 +218,12 @@ def jit_over_seeds(fn, mesh: Mesh, num_replicated: int = 0, donate_argnums=()):
 def make_train_sharded(config, mesh: Mesh, trainer=None):
     """`train(keys) -> (state, metrics)`: `jax.vmap(make_train(config))` jitted over `mesh`, every
     output leaf `[num_seeds, ...]` sharded over the seeds. `keys` must be placed with
-    `shard_seeds` (or be host values)."""
+    `shard_seeds` (or be host values). Without a `trainer`, `auto` learner steps are XLA's
+    unless `config` was `cemrl_jax.train.resolve`d for the seeds a device holds."""
     from cemrl_jax import core
     from cemrl_jax.train import make_train
 
-    train = make_train(config) if trainer is None else core.make_train(config, trainer)
+    train = make_train(config, None) if trainer is None else core.make_train(config, trainer)
     return jit_over_seeds(jax.vmap(train), mesh)
 
 
@@ -230,8 +231,11 @@ def train_sharded(config, keys: jax.Array, devices: int | str = AUTO) -> tuple[A
     """`jax.vmap(make_train(config))(keys)` with the seeds (`keys`' leading axis) over `devices`
     devices (`auto`: every device if they divide evenly, else one). The rule is checked before
     anything compiles."""
+    from cemrl_jax.train import resolve
+
     num_devices, _ = choose_devices(devices, int(keys.shape[0]))
     mesh = seed_mesh(num_devices)
+    config = resolve(config, int(keys.shape[0]) // num_devices)
     return make_train_sharded(config, mesh)(shard_seeds(keys, mesh))
 
 
@@ -318,7 +322,8 @@ def make_train_over_population(config, mesh: Mesh, trainer=None):
     from cemrl_jax.train import make_train
 
     check_population_devices(mesh.size, config, len(jax.devices()))
-    train = make_train(config) if trainer is None else core.make_train(config, trainer)
+    # `auto` learner steps: XLA's (the pallas steps run on one device)
+    train = make_train(config, None) if trainer is None else core.make_train(config, trainer)
     jitted = jax.jit(jax.vmap(train))
 
     def run(keys):

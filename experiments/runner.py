@@ -35,7 +35,7 @@ from cemrl_jax.config import Config
 from cemrl_jax.envs import with_warp_worlds
 from cemrl_jax.logger import MetricsLogger, order_columns
 from cemrl_jax.memory import check_fits
-from cemrl_jax.train import make_trainer
+from cemrl_jax.train import make_trainer, resolve
 from experiments import rundir
 from experiments.checkpoints import (
     describe_complete,
@@ -116,11 +116,6 @@ class Runner:
             raise ValueError("wandb=true needs the wandb package: pip install wandb")
         if config.total_steps >= 2**31:
             raise ValueError(f"total_steps={config.total_steps} must be < 2**31 (int32 counters)")
-        # Builds the environment and checks one seed fits; MuJoCo Warp's shared buffers are sized
-        # for every seed's worlds (config.yaml keeps warp_worlds=0, automatic).
-        self.trainer = make_trainer(with_warp_worlds(config, options.num_seeds))
-        self.env = self.trainer.env
-        self.obs_size = self.trainer.obs_size
         # The seeds' devices (ValueError before compiling if the count breaks the rule).
         self.pop_mesh = None  # the population's mesh (pop_devices > 1), else None
         if options.pop_devices > 1:
@@ -132,6 +127,21 @@ class Runner:
         if note:
             log.info(note)
         per_device = options.num_seeds // self.num_devices
+        # Builds the environment and checks one seed fits; MuJoCo Warp's shared buffers are sized
+        # for every seed's worlds, the `auto` learner steps chosen for the seeds of one device
+        # (config.yaml keeps warp_worlds=0 and auto: decided again on resuming).
+        run_config = resolve(
+            with_warp_worlds(config, options.num_seeds),
+            per_device if self.pop_mesh is None else None,
+        )
+        chosen = [f"{name}=pallas" for name in run_config.kernel_steps
+                  if getattr(config, name) == "auto"]
+        if chosen:
+            log.info(f"auto learner steps: {', '.join(chosen)} (one seed on an NVIDIA Hopper "
+                     "card: the kernels are faster there; =xla for XLA's)")
+        self.trainer = make_trainer(run_config)
+        self.env = self.trainer.env
+        self.obs_size = self.trainer.obs_size
         self.need = check_fits(config, self.obs_size, self.env.action_size, per_device)
         announce(config, self.trainer, self.seeds, self.need, run_dir, options.deterministic)
         self.keys = jax.vmap(jax.random.key)(jnp.asarray(self.seeds, dtype=jnp.uint32))

@@ -348,6 +348,66 @@ def test_a_population_over_devices_refuses_the_kernels():
     distributed.check_population_devices(2, Config(env="toy"), available=2)
 
 
+PAPER = Config(env="toy")  # 400-300 networks, a tanh actor, batch 100: the shapes auto measured
+
+
+@pytest.mark.parametrize("algo", ["cem_td3", "cem_ddpg"])
+def test_auto_picks_the_kernels_for_one_seed_on_a_hopper_card(algo):
+    from cemrl_jax.config import choose_step_impls
+
+    config = PAPER.replace(algo=algo)
+    assert (config.actor_step_impl, config.critic_step_impl) == ("auto", "auto")
+    chosen = choose_step_impls(config, 1, hopper_gpu=True)
+    assert (chosen.actor_step_impl, chosen.critic_step_impl) == ("pallas", "pallas")
+    # everything else is unchanged
+    assert chosen.replace(actor_step_impl="auto", critic_step_impl="auto") == config
+
+
+@pytest.mark.parametrize(
+    "num_seeds, hopper_gpu, overrides",
+    [
+        (10, True, {}),  # ten seeds vmapped: XLA's steps are faster
+        (None, True, {}),  # seed count not known (sharded by the caller)
+        (1, False, {}),  # a CPU, or a card older than Hopper
+        (1, True, {"algo": "td3"}),  # TD3's iterations: the kernels cover CEM-RL's blocks only
+        (1, True, {"algo": "multi_td3"}),
+        (1, True, {"algo": "erl"}),
+        (1, True, {"algo": "cem"}),  # no learners
+        (1, True, {"actor_hidden": (256, 256)}),  # not the shapes measured
+        (1, True, {"critic_hidden": (400, 300, 200)}),
+        (1, True, {"actor_activation": "relu"}),
+        (1, True, {"layer_norm": True}),
+        (1, True, {"batch_size": 256}),
+    ],
+)
+def test_auto_is_xla_where_the_kernels_were_not_measured_faster(num_seeds, hopper_gpu, overrides):
+    from cemrl_jax.config import choose_step_impls
+
+    chosen = choose_step_impls(PAPER.replace(**overrides), num_seeds, hopper_gpu)
+    assert (chosen.actor_step_impl, chosen.critic_step_impl) == ("xla", "xla")
+
+
+def test_auto_keeps_what_was_given_and_the_flat_optimizer_keeps_xlas_critic():
+    from cemrl_jax.config import choose_step_impls
+
+    chosen = choose_step_impls(PAPER.replace(flat_optimizer=True), 1, hopper_gpu=True)
+    assert (chosen.actor_step_impl, chosen.critic_step_impl) == ("pallas", "xla")
+    given = PAPER.replace(actor_step_impl="xla", critic_step_impl="pallas")
+    assert choose_step_impls(given, 10, hopper_gpu=False) == given
+    # auto is no explicit pallas: the kernels' own limits do not refuse it
+    Config(env="toy", actor_hidden=(8, 8, 8), actor_activation="relu", flat_optimizer=True)
+
+
+def test_resolve_decides_auto_for_this_device():
+    from cemrl_jax.train import on_hopper_gpu, resolve
+
+    expected = "pallas" if on_hopper_gpu() else "xla"
+    assert resolve(PAPER).actor_step_impl == expected
+    assert resolve(PAPER, 10).actor_step_impl == "xla"
+    if jax.default_backend() == "cpu":
+        assert not on_hopper_gpu()
+
+
 def _random_batch(key, batch: int, obs: int, action: int) -> Transition:
     keys = jax.random.split(key, 5)
     return Transition(

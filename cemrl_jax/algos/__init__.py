@@ -39,6 +39,7 @@ class AlgoSpec:
     defaults: Mapping[str, Any] = field(default_factory=dict)  # Config values unless the user's
     variants: tuple[str, ...] = ()  # the appendices' variants it implements (config.VARIANTS)
     check: Callable[[Any], None] = _no_checks  # (Config) -> raises ValueError naming the field
+    pallas_steps: bool = False  # its gradient blocks can run the pallas steps (Config.*_step_impl)
 
     def __post_init__(self):
         object.__setattr__(self, "defaults", MappingProxyType(dict(self.defaults)))

@@ -405,11 +405,12 @@ _SHARED = dict(
     uses_critic=_uses_critic,
     check=_check,
 )
-for _name, _summary, _twin, _variants in (
-    ("cem_td3", "CEM-RL with TD3 learners (the paper's CEM-RL)", True, VARIANTS),
-    ("cem_ddpg", "CEM-RL with DDPG learners (one critic, no target noise)", False, VARIANTS),
-    ("cem", "plain CEM: no learners, no critic", True, ("importance_mixing",)),
+for _name, _summary, _twin, _variants, _learners in (
+    ("cem_td3", "CEM-RL with TD3 learners (the paper's CEM-RL)", True, VARIANTS, True),
+    ("cem_ddpg", "CEM-RL with DDPG learners (one critic, no target noise)", False, VARIANTS, True),
+    ("cem", "plain CEM: no learners, no critic", True, ("importance_mixing",), False),
 ):
     register(
-        AlgoSpec(name=_name, summary=_summary, twin_critic=_twin, variants=_variants, **_SHARED)
+        AlgoSpec(name=_name, summary=_summary, twin_critic=_twin, variants=_variants,
+                 pallas_steps=_learners, **_SHARED)
     )
