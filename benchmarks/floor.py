@@ -13,8 +13,8 @@ step. That is the floor to hold an N-seed run against, not N times the one-seed 
 
     python -m benchmarks.floor --envs ant,halfcheetah,hopper --json out/floor.json
     python -m benchmarks.floor --envs ant --seeds 1,10
-    python -m benchmarks.floor --envs ant --parts learner --seeds 1,10 \
-        --variants "default;actor_step_impl=pallas critic_step_impl=pallas"
+    python -m benchmarks.floor --envs ant --parts learner --seeds 1,10 --variants \
+        "actor_step_impl=xla critic_step_impl=xla;actor_step_impl=pallas critic_step_impl=pallas"
 
 `--variants` measures several settings in one process, on the same card, one row each (every
 row is printed as it is measured, so a stopped job keeps the finished ones).

@@ -74,12 +74,13 @@ JOBS["floor_learner_kernels"] = ["benchmarks.floor", "--envs", "ant", "--parts",
 JOBS["trace_learner_xla"] = ["benchmarks.kernel_trace", "--envs", "ant", "--seeds", "1,10",
                              "--steps", "100", "--top", "14", "--set", *_XLA]
 JOBS["trace_learner_pallas"] = [*JOBS["trace_learner_xla"][:-2], *_PALLAS]
-# ... and in whole generations at one seed, where their floor is lower: XLA's steps against the
+# ... and in generations at one seed, where their floor is lower: XLA's steps against the
 # default (`auto`: the kernels on an NVIDIA Hopper card), two generations each in the shape of a
-# 1M-step run's middle, one process.
+# 1M-step run's middle and each one's phases (the two train apart, so their generations play
+# episodes of other lengths: the gradient phase, a fixed amount of work, is the comparison).
 JOBS["throughput_ant_kernels"] = [
     "benchmarks.throughput", "--envs", "ant", "--seeds", "1", "--generations", "2",
-    "--repeats", "1", "--no-baseline", "--no-phases", "--no-floors", "--variants",
+    "--repeats", "3", "--no-baseline", "--no-floors", "--variant-phases", "--variants",
     " ".join(_XLA) + ";default"]
 # The hopper table (every algorithm, hopper, 200k counted steps, 3 seeds) in invocations of under
 # 10 minutes each: one job per algorithm, alone on the card (processes sharing one GPU

@@ -20,6 +20,14 @@ a 10-seed generation against a 10-seed floor. The per-phase breakdown runs for `
     python -m benchmarks.throughput --envs ant --seeds 1,10 --no-phases --no-baseline \
         --variants "default;presample_draws=true flat_optimizer=true;physics=warp"
 
+Variants that change the arithmetic (matmul precision, the learner steps' kernels) train apart
+within a generation, so their episodes, and with them the play loop's length, differ: their
+`gen_s` do not compare. `--variant-phases` times every variant's phases (a fixed amount of work
+each) in its own breakdown row:
+
+    python -m benchmarks.throughput --envs ant --seeds 1 --no-floors --no-baseline \
+        --variant-phases --variants "actor_step_impl=xla critic_step_impl=xla;default"
+
 Scaling rows (`--pops 100,1000`) keep `num_learners=5` and time the phases that grow with the
 population (rollouts, buffer insert, CEM); the gradient phase does not depend on it.
 """
@@ -27,6 +35,7 @@ population (rollouts, buffer insert, CEM); the gradient phase does not depend on
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 
 import jax
@@ -244,6 +253,8 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--phase-seeds", default="1",
                         help="num_seeds of the per-phase breakdown (each vmapped over seeds)")
     parser.add_argument("--no-phases", action="store_true")
+    parser.add_argument("--variant-phases", action="store_true",
+                        help="the per-phase breakdown for every variant, not the --set alone")
     parser.add_argument("--no-baseline", action="store_true")
     parser.add_argument("--no-floors", action="store_true",
                         help="skip the measured floors (rows then have no x_floor)")
@@ -293,9 +304,12 @@ def main(argv=None):
                               "speedup_most_seeds": b["baseline_gen_s"] * mine[-1]["seeds"]
                               / mine[-1]["gen_s"]})
             print(base_rows[-1], flush=True)
-        for num_seeds in () if args.no_phases else phase_seeds:
-            p = phases(config, args.repeats, num_seeds)
-            row = {"env": name, "seeds": num_seeds, "pop": config.pop_size}
+        phase_variants = variants if args.variant_phases else [(None, {})]
+        for num_seeds, (label, changes) in itertools.product(
+                () if args.no_phases else phase_seeds, phase_variants):
+            p = phases(config.replace(**changes), args.repeats, num_seeds)
+            row = {"env": name, **({"variant": label} if label else {}), "seeds": num_seeds,
+                   "pop": config.pop_size}
             for k, v in p.items():
                 row[k] = v
                 if k in floors.get(num_seeds, {}):
@@ -316,7 +330,8 @@ def main(argv=None):
                        "run_1M_s", "gen_floor_s", "x_floor"]))
     if phase_rows:
         print()
-        print(table(phase_rows, ["env", "seeds", "pop", "rollouts_s", "rollouts_x_floor",
+        variant = ["variant"] if args.variant_phases else []
+        print(table(phase_rows, ["env", *variant, "seeds", "pop", "rollouts_s", "rollouts_x_floor",
                                  "critic_blocks_s", "critic_blocks_x_floor", "actor_blocks_s",
                                  "actor_blocks_x_floor", "buffer_add_s", "cem_s"]))
     if base_rows:

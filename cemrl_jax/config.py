@@ -111,7 +111,8 @@ class Config:
     # critic's with flat_optimizer=false; on a CPU they run in Pallas' interpreter; on an H200
     # faster than xla at one seed, slower at ten: benchmarks/RESULTS.md 2026-12-25 (f)) |
     # auto (pallas where measured faster: one seed on one NVIDIA Hopper card or newer, cem_td3 or
-    # cem_ddpg, 400-300 networks, batch_size <= 128; xla elsewhere; `choose_step_impls`)
+    # cem_ddpg, 400-300 networks, batch_size <= 128; xla elsewhere, CPUs and ten seeds included;
+    # cemrl_jax.config.choose_step_impls, benchmarks/RESULTS.md 2026-12-25 (g))
     actor_step_impl: str = "auto"
     critic_step_impl: str = "auto"  # the same choice for the critic blocks' steps
     # Triton's options for the pallas steps' kernels on a GPU (the same results whatever they are)

@@ -205,6 +205,33 @@ def test_throughput_variants_time_each_config_side_by_side(monkeypatch, capsys, 
     assert timed == []
 
 
+def test_variant_phases_break_down_every_variant(monkeypatch, capsys, tmp_path):
+    """`--variant-phases`: one breakdown row per variant, each phase timed with its overrides
+    (a fixed amount of work, where whole generations of variants that train apart differ)."""
+    import json
+
+    from benchmarks import throughput
+
+    timed = []
+
+    def phases(config, repeats, num_seeds):
+        timed.append((num_seeds, config.actor_step_impl, config.flat_optimizer))
+        return {"rollouts_s": 1.0, "critic_blocks_s": float(len(timed))}
+
+    monkeypatch.setattr(throughput, "phases", phases)
+    monkeypatch.setattr(throughput, "end_to_end", lambda config, n, g: {"gen_s": 1.0})
+    out_json = tmp_path / "tp.json"
+    throughput.main(["--envs", "toy", "--seeds", "1", "--phase-seeds", "1,2", "--no-baseline",
+                     "--no-floors", "--set", *_TINY_SET, "--json", str(out_json),
+                     "--variant-phases", "--variants", "default;flat_optimizer=true"])
+    assert timed == [(1, "auto", False), (1, "auto", True), (2, "auto", False), (2, "auto", True)]
+    rows = json.loads(out_json.read_text())["phases"]
+    assert [(r["seeds"], r["variant"], r["critic_blocks_s"]) for r in rows] == [
+        (1, "default", 1.0), (1, "flat_optimizer=true", 2.0),
+        (2, "default", 3.0), (2, "flat_optimizer=true", 4.0)]
+    assert "| toy | flat_optimizer=true | 2 | 10 | 1 |" in capsys.readouterr().out
+
+
 def test_floor_rows_name_their_seeds_and_batch():
     from benchmarks import floor
     from cemrl_jax import Config

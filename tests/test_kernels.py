@@ -495,3 +495,29 @@ def test_at_odd_sizes_and_large_batches_both_steps_take_td3s_gradients(obs, acti
     _assert_mus_match(mus, 1e-5)
     for want, got in losses:
         np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
+def test_the_runner_decides_auto_for_the_seeds_of_one_device(monkeypatch, tmp_path, caplog):
+    """The runner resolves `auto` for its seed count (one device here) and says when it picked
+    the kernels; config.yaml keeps `auto`."""
+    import logging
+
+    from conftest import TINY
+
+    from experiments import runner
+    from experiments.driver import RunOptions
+
+    asked = []
+
+    def resolve(config, num_seeds=1):  # a Hopper card's choice (built here, never run)
+        asked.append(num_seeds)
+        return config.replace(actor_step_impl="pallas", critic_step_impl="xla")
+
+    monkeypatch.setattr(runner, "resolve", resolve)
+    config = Config(**{**TINY, "actor_hidden": (16, 16)})
+    with caplog.at_level(logging.INFO, logger="experiments"):
+        run = runner.Runner(config, RunOptions(num_seeds=3), tmp_path / "run", resume=False)
+    run.close()
+    assert asked == [3]
+    assert run.config.actor_step_impl == "auto"
+    assert "auto learner steps: actor_step_impl=pallas" in caplog.text
