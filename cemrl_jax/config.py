@@ -449,8 +449,7 @@ def choose_step_impls(config: Config, num_seeds: int | None, hopper_gpu: bool) -
         hopper_gpu
         and num_seeds == 1
         and config.spec.pallas_steps
-        and tuple(config.actor_hidden) == AUTO_PALLAS_HIDDEN
-        and tuple(config.critic_hidden) == AUTO_PALLAS_HIDDEN
+        and config.actor_hidden == config.critic_hidden == AUTO_PALLAS_HIDDEN
         and config.actor_activation == "tanh"
         and not config.layer_norm
         and config.batch_size <= AUTO_PALLAS_MAX_BATCH

@@ -45,5 +45,4 @@ def make_trainer(config: Config, num_seeds: int | None = 1) -> Trainer:
 
 def make_train(config: Config, num_seeds: int | None = 1):
     """`train(key) -> (final_state, metrics)`; see `cemrl_jax.core.make_train`."""
-    config = resolve(config, num_seeds)
-    return core.make_train(config, make_trainer(config))
+    return core.make_train(config, make_trainer(config, num_seeds))
